@@ -1,0 +1,278 @@
+"""The Gymnasium keystep env: one action = the next gripper keystep, reached by a motion planner.
+
+``step`` plans the arm to the commanded tool pose with the gripper state kept (screw motion, then RRTConnect),
+executes the joint path through ManiSkill's joint-position controller without rendering, retries (like SUGAR's
+evaluator: up to ``max_retries`` attempts until the tool is within ``retry_tolerance``), then opens or closes
+the gripper if the openness changed, renders the three cameras once and checks success. The observation is
+described in ``sugar_envs.observation``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import sapien
+import torch
+from gymnasium import spaces
+
+from sugar_envs.cameras import CAMERA_UIDS
+from sugar_envs.fusion import FusedCloud, fuse_points
+from sugar_envs.observation import MAX_KEYSTEPS, ObservationConfig, observation_space
+from sugar_envs.planning import ArmPlanner
+from sugar_envs.registry import get_task
+from sugar_envs.robot import ROBOT_UIDS
+from sugar_envs.vulkan import has_nvidia_device
+
+GRIPPER_OPEN_COMMAND, GRIPPER_CLOSED_COMMAND = 1.0, -1.0
+GRIPPER_STEPS = 8
+"""Control steps (20 Hz) given to the gripper to open or close."""
+SETTLE_STEPS = 10
+"""Extra control steps holding the last waypoint until the arm is still."""
+QUAT_NORM_EPS = 1e-6
+
+
+@dataclass
+class StepTiming:
+    """Wall-clock seconds of the last keystep, split as in the benchmark (not in ``info``: not deterministic)."""
+
+    plan: float = 0.0
+    execute: float = 0.0
+    observe: float = 0.0
+
+
+def parse_action(action) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Validate a keystep action and return (position, unit quaternion w x y z, open)."""
+    array = np.asarray(action, dtype=np.float64)
+    if array.shape != (8,):
+        raise ValueError(f"action must have shape (8,) = position (3), quaternion (4), openness (1); "
+                         f"got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"action contains NaN or inf: {array.tolist()}")
+    quat = array[3:7]
+    norm = np.linalg.norm(quat)
+    if norm < QUAT_NORM_EPS:
+        raise ValueError(f"action quaternion {quat.tolist()} has (near) zero norm")
+    return array[:3], quat / norm, bool(array[7] >= 0.5)
+
+
+class KeystepEnv(gymnasium.Env):
+    """Keystep env of one registered task; make it with ``gymnasium.make(task_id, **options)``."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, task: str, variation: int | None = 0, observation: ObservationConfig | dict | None = None,
+                 robot_mesh: str = "lowpoly", max_retries: int = 10, retry_tolerance: float = 0.05,
+                 render_mode: str | None = None, sim_backend: str = "cpu", render_backend: str | None = None):
+        """
+        Args:
+            task: registered task id.
+            variation: variation used when ``reset`` gets none in ``options``; None draws one per episode.
+            observation: ``ObservationConfig`` or a dict of its fields.
+            robot_mesh: ``lowpoly`` (decimated Panda visual mesh, fast on CPU) or ``full``.
+            max_retries: planning/execution attempts per keystep until within ``retry_tolerance``.
+            retry_tolerance: tool position error (m) that counts as reached.
+            render_mode: None or ``rgb_array`` (the three camera images side by side).
+            sim_backend, render_backend: ManiSkill backends; render defaults to GPU where an NVIDIA one exists.
+        """
+        self.spec_task = get_task(task)
+        if isinstance(observation, dict):
+            observation = ObservationConfig.from_dict(observation)
+        self.config = observation or ObservationConfig()
+        if robot_mesh not in ROBOT_UIDS:
+            raise ValueError(f"robot_mesh must be one of {sorted(ROBOT_UIDS)}, got {robot_mesh!r}")
+        if variation is not None:
+            self._check_variation(variation)
+        if max_retries < 1 or retry_tolerance <= 0:
+            raise ValueError(f"max_retries must be >= 1 and retry_tolerance > 0, got {max_retries}, "
+                             f"{retry_tolerance}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.default_variation = variation
+        self.max_retries = max_retries
+        self.retry_tolerance = retry_tolerance
+        self.render_mode = render_mode
+        self.keep_table = self.spec_task.keep_table if self.config.keep_table is None else self.config.keep_table
+        self.task = self.spec_task.env_cls(
+            obs_mode="none", reward_mode="none", control_mode="pd_joint_pos",
+            robot_uids=ROBOT_UIDS[robot_mesh], image_size=self.config.image_size,
+            shader_pack=self.config.shader_pack,
+            sensor_configs=dict(width=self.config.image_size, height=self.config.image_size,
+                                shader_pack=self.config.shader_pack),
+            sim_backend=sim_backend,
+            render_backend=render_backend or ("gpu" if has_nvidia_device() else "cpu"),
+        )
+        robot = self.task.agent.robot
+        self.planner = ArmPlanner(
+            urdf=self.task.agent.urdf_path,
+            link_names=[link.get_name() for link in robot.get_links()],
+            joint_names=[joint.get_name() for joint in robot.get_active_joints()],
+            base_pose=robot.pose.sp,
+            time_step=self.task.control_timestep,
+        )
+        self.observation_space = observation_space(self.config)
+        self.action_space = spaces.Box(
+            low=np.array([*self.config.workspace_low, -1, -1, -1, -1, 0], np.float32),
+            high=np.array([*self.config.workspace_high, 1, 1, 1, 1, 1], np.float32),
+            dtype=np.float32,
+        )
+        self.timing = StepTiming()
+        self._episode_seed = 0
+        self._keystep = 0
+        self._gripper_open = True
+        self._images: dict[str, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        variation = options.pop("variation", self.default_variation)
+        if variation is None:
+            variation = int(self.np_random.integers(self.spec_task.num_variations))
+        self._check_variation(variation)
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; known: ['variation']")
+        self._episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
+        self.task.reset(seed=self._episode_seed, options={"variation": int(variation)})
+        self._keystep = 0
+        self._gripper_open = True
+        start = time.perf_counter()
+        obs = self._observe()
+        self.timing = StepTiming(observe=time.perf_counter() - start)
+        return obs, self._info(self._success())
+
+    def step(self, action):
+        position, quat, want_open = parse_action(action)
+        target = sapien.Pose(p=position, q=quat)
+        timing = StepTiming()
+        status, steps, attempts, error = "not planned", 0, 0, self._distance_to(position)
+        for attempts in range(1, self.max_retries + 1):
+            start = time.perf_counter()
+            plan = self.planner.plan(target, self._qpos(), seed=self._episode_seed * 1000 + self._keystep * 16
+                                     + attempts)
+            timing.plan += time.perf_counter() - start
+            status = plan.status
+            start = time.perf_counter()
+            if plan.ok:
+                steps += self._follow(plan.positions)
+            timing.execute += time.perf_counter() - start
+            error = self._distance_to(position)
+            if error <= self.retry_tolerance:
+                break
+        start = time.perf_counter()
+        if want_open != self._gripper_open:
+            steps += self._actuate_gripper(want_open)
+        timing.execute += time.perf_counter() - start
+        self._keystep += 1
+        start = time.perf_counter()
+        obs = self._observe()
+        timing.observe = time.perf_counter() - start
+        self.timing = timing
+        success = self._success()
+        info = self._info(success)
+        info.update(planner_status=status, position_error=float(error), attempts=attempts,
+                    low_level_steps=steps)
+        return obs, float(success), success, False, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return np.concatenate([self._images[uid] for uid in CAMERA_UIDS], axis=1)
+
+    def close(self):
+        self.task.close()
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def segmentation_id_map(self) -> dict:
+        """Segmentation id -> ManiSkill actor or link, to name ``instance_id`` values."""
+        return self.task.segmentation_id_map
+
+    def expert_keysteps(self) -> list[np.ndarray]:
+        """The scripted expert's keystep actions for the current episode (call right after ``reset``)."""
+        return self.spec_task.expert(self.task)
+
+    def instructions(self) -> list[str]:
+        return self.task.instructions()
+
+    def _check_variation(self, variation) -> None:
+        if not (isinstance(variation, (int, np.integer)) and 0 <= variation < self.spec_task.num_variations):
+            raise ValueError(f"{self.spec_task.id}: variation must be an int in "
+                             f"[0, {self.spec_task.num_variations}), got {variation!r}")
+
+    def _qpos(self) -> np.ndarray:
+        return self.task.agent.robot.get_qpos()[0].cpu().numpy()
+
+    def _distance_to(self, position: np.ndarray) -> float:
+        return float(np.linalg.norm(self.task.tcp_position() - position))
+
+    def _gripper_command(self) -> float:
+        return GRIPPER_OPEN_COMMAND if self._gripper_open else GRIPPER_CLOSED_COMMAND
+
+    def _control(self, arm_qpos: np.ndarray) -> None:
+        action = np.concatenate([arm_qpos[:7], [self._gripper_command()]]).astype(np.float32)
+        self.task._step_action(torch.from_numpy(action)[None])
+
+    def _follow(self, path: np.ndarray) -> int:
+        for qpos in path:
+            self._control(qpos)
+        for settle in range(SETTLE_STEPS):
+            if self.task.agent.is_static(0.05)[0]:
+                return len(path) + settle
+            self._control(path[-1])
+        return len(path) + SETTLE_STEPS
+
+    def _actuate_gripper(self, want_open: bool) -> int:
+        self._gripper_open = want_open
+        hold = self._qpos()
+        for _ in range(GRIPPER_STEPS):
+            self._control(hold)
+        return GRIPPER_STEPS
+
+    def _success(self) -> bool:
+        return bool(self.task.evaluate()["success"][0])
+
+    def _info(self, success: bool) -> dict:
+        instructions = self.task.instructions()
+        return {"instruction": instructions[0], "instructions": tuple(instructions),
+                "variation": self.task.variation, "success": success}
+
+    def _observe(self) -> dict:
+        cloud = self._capture_cloud()
+        tcp = self.task.agent.tcp.pose
+        return {
+            "pointcloud": np.concatenate([cloud.xyz, cloud.rgb], axis=1),
+            "instance_id": cloud.instance_id,
+            "gripper_pose": np.concatenate([tcp.p[0].cpu().numpy(), tcp.q[0].cpu().numpy()]).astype(np.float32),
+            "gripper_open": np.array([1.0 if self._gripper_open else 0.0], np.float32),
+            "keystep": np.array([min(self._keystep, MAX_KEYSTEPS)], np.int32),
+            "instruction": self.task.instructions()[0],
+        }
+
+    def _capture_cloud(self) -> FusedCloud:
+        task = self.task
+        task.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+        xyz, rgb, seg = [], [], []
+        sensors = task.scene.sensors
+        for uid in CAMERA_UIDS:
+            sensors[uid].capture()
+        for uid in CAMERA_UIDS:
+            sensor = sensors[uid]
+            images = sensor.get_obs(rgb=True, depth=False, position=True, segmentation=True)
+            cam2world = sensor.get_params()["cam2world_gl"][0].cpu().numpy().astype(np.float64)
+            points = images["position"][0].cpu().numpy().reshape(-1, 3).astype(np.float64) / 1000.0
+            xyz.append(points @ cam2world[:3, :3].T + cam2world[:3, 3])
+            colour = images["rgb"][0].cpu().numpy()
+            rgb.append(colour.reshape(-1, 3))
+            seg.append(images["segmentation"][0].cpu().numpy().reshape(-1).astype(np.int32))
+            if self.render_mode == "rgb_array":
+                self._images[uid] = colour
+        rng = np.random.default_rng([self._episode_seed, self._keystep])
+        return fuse_points(
+            np.concatenate(xyz), np.concatenate(rgb), np.concatenate(seg),
+            workspace_low=np.asarray(self.config.workspace_low), workspace_high=np.asarray(self.config.workspace_high),
+            num_points=self.config.num_points, voxel_size=self.config.voxel_size, keep_table=self.keep_table,
+            table_margin=self.config.table_margin, rng=rng,
+        )
