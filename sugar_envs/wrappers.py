@@ -1,0 +1,38 @@
+"""Wrappers for libraries with narrower space support than Gymnasium.
+
+``make_sb3_env(task_id)`` gives a Stable-Baselines3-compatible view of a keystep env: the text instruction is
+dropped from the observation (it stays in ``info["instruction"]``), the point cloud is flattened to
+(6N,) and the action is rescaled to [-1, 1] (SB3 assumes symmetric, normalised actions).
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.wrappers import RescaleAction
+
+
+class SB3Observation(gymnasium.ObservationWrapper):
+    """Drops ``instruction`` and flattens ``pointcloud`` (N, 6) -> (6N,), point-major (x y z r g b per point)."""
+
+    def __init__(self, env: gymnasium.Env):
+        super().__init__(env)
+        source = env.observation_space
+        cloud = source["pointcloud"]
+        self.observation_space = spaces.Dict(
+            {
+                "pointcloud": spaces.Box(cloud.low.reshape(-1), cloud.high.reshape(-1), dtype=np.float32),
+                **{k: v for k, v in source.spaces.items() if k not in ("pointcloud", "instruction")},
+            }
+        )
+
+    def observation(self, observation: dict) -> dict:
+        out = {k: v for k, v in observation.items() if k != "instruction"}
+        out["pointcloud"] = observation["pointcloud"].reshape(-1)
+        return out
+
+
+def make_sb3_env(task_id: str, **kwargs) -> gymnasium.Env:
+    """``gymnasium.make(task_id, **kwargs)`` wrapped for Stable-Baselines3."""
+    return RescaleAction(SB3Observation(gymnasium.make(task_id, **kwargs)), -1.0, 1.0)
