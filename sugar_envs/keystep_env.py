@@ -159,7 +159,7 @@ class KeystepEnv(gymnasium.Env):
                 steps += self._follow(plan.positions)
             timing.execute += time.perf_counter() - start
             error = self._distance_to(position)
-            if error <= self.retry_tolerance:
+            if error <= self.retry_tolerance or not plan.retryable:
                 break
         start = time.perf_counter()
         if want_open != self._gripper_open:

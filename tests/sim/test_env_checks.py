@@ -24,9 +24,11 @@ def env(request):
     env.close()
 
 
-def test_gymnasium_check_env_passes_without_warnings(env):
+def test_gymnasium_check_env_passes_without_unexpected_warnings(env):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        # expected: the action is a world-frame pose in metres, deliberately not rescaled to [-1, 1]
+        warnings.filterwarnings("ignore", message=".*symmetric and normalized space.*")
         gymnasium_check_env(env.unwrapped, skip_render_check=True)
 
 
@@ -65,14 +67,24 @@ def test_nan_action_raises(env):
         env.step(np.array([np.nan, 0, 0.2, 0, 1, 0, 0, 1], np.float32))
 
 
-def test_unreachable_pose_keeps_the_arm_and_reports_why(env):
+def test_out_of_reach_pose_keeps_the_arm_and_reports_why(env):
     obs, _ = env.reset(seed=0)
     far = np.array([1.5, 1.5, 0.3, 0, 1, 0, 0, 1], np.float32)  # 2 m from the base
     obs2, reward, terminated, truncated, info = env.step(far)
     assert reward == 0 and not terminated
-    assert info["planner_status"].startswith("screw:") and "rrt:" in info["planner_status"]
-    assert info["low_level_steps"] == 0 and info["attempts"] == env.unwrapped.max_retries
+    assert info["planner_status"].startswith("out of reach")
+    assert info["low_level_steps"] == 0 and info["attempts"] == 1
     assert np.allclose(obs2["gripper_pose"], obs["gripper_pose"], atol=1e-3)
+
+
+def test_unplannable_pose_in_reach_is_retried_and_reported(env):
+    obs, _ = env.reset(seed=0)
+    below_table = np.array([0.0, 0.0, -0.3, 0, 1, 0, 0, 1], np.float32)  # in reach, inside the table
+    obs2, reward, terminated, truncated, info = env.step(below_table)
+    assert not terminated
+    assert info["attempts"] == env.unwrapped.max_retries
+    assert info["position_error"] > env.unwrapped.retry_tolerance
+    assert "screw" in info["planner_status"] and "rrt" in info["planner_status"]
 
 
 def test_variation_changes_the_instruction_and_bad_variations_raise(env):
