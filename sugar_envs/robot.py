@@ -56,7 +56,11 @@ def decimate_glb(source: Path, target: Path, fraction: float = LOWPOLY_FACE_FRAC
         faces = len(mesh.faces)
         if faces > LOWPOLY_MIN_FACES:
             target_faces = min(LOWPOLY_MAX_FACES, max(LOWPOLY_MIN_FACES, int(faces * fraction)))
-            mesh = mesh.simplify_quadric_decimation(face_count=target_faces)
+            decimated = mesh.simplify_quadric_decimation(face_count=target_faces)
+            if len(decimated.faces) > 2 * target_faces:
+                # many tiny disconnected pieces (the D415 model) stall decimation: use the hull's shape
+                decimated = mesh.convex_hull.simplify_quadric_decimation(face_count=target_faces)
+            mesh = decimated
         mesh.visual = trimesh.visual.TextureVisuals(
             material=trimesh.visual.material.PBRMaterial(baseColorFactor=colour, metallicFactor=0.0,
                                                          roughnessFactor=0.6)

@@ -13,7 +13,7 @@ def _draw_cloud(ax, pointcloud: np.ndarray, elev: float, azim: float, title: str
     ax.view_init(elev=elev, azim=azim)
     centre = xyz.mean(0)
     half = max(float(np.ptp(xyz, axis=0).max()) / 2, 0.05)
-    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
+    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre, strict=True):
         setter(c - half, c + half)
     ax.set_box_aspect((1, 1, 1))
     ax.set_title(title, fontsize=8)

@@ -35,4 +35,6 @@ class SB3Observation(gymnasium.ObservationWrapper):
 
 def make_sb3_env(task_id: str, **kwargs) -> gymnasium.Env:
     """``gymnasium.make(task_id, **kwargs)`` wrapped for Stable-Baselines3."""
-    return RescaleAction(SB3Observation(gymnasium.make(task_id, **kwargs)), -1.0, 1.0)
+    env = SB3Observation(gymnasium.make(task_id, **kwargs))
+    shape = env.action_space.shape
+    return RescaleAction(env, np.full(shape, -1.0, np.float32), np.full(shape, 1.0, np.float32))

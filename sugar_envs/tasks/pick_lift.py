@@ -75,7 +75,7 @@ class PickLift(SugarTaskEnv):
         super()._initialize_episode(env_idx, options)
         xy = sample_separated(self.rng, 3, SPAWN_LOW, SPAWN_HIGH, MIN_SEPARATION)
         colours = [self.variation, *other_colour_indices(self.rng, self.variation, 2)]
-        for cube, position, colour in zip(self.cubes, xy, colours):
+        for cube, position, colour in zip(self.cubes, xy, colours, strict=True):
             yaw = self.rng.uniform(-np.pi, np.pi)
             cube.set_pose(sapien.Pose(p=[*position, CUBE_HALF_SIZE], q=euler2quat(0, 0, yaw)))
             set_actor_colour(cube, COLOURS[colour].rgb)

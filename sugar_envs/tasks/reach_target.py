@@ -59,7 +59,7 @@ class ReachTarget(SugarTaskEnv):
         super()._initialize_episode(env_idx, options)
         centres = sample_separated(self.rng, 3, SPAWN_LOW, SPAWN_HIGH, MIN_SEPARATION)
         colours = [self.variation, *other_colour_indices(self.rng, self.variation, 2)]
-        for sphere, centre, colour in zip(self.spheres, centres, colours):
+        for sphere, centre, colour in zip(self.spheres, centres, colours, strict=True):
             sphere.set_pose(sapien.Pose(p=centre))
             set_actor_colour(sphere, COLOURS[colour].rgb)
 

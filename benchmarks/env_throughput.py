@@ -1,0 +1,72 @@
+"""Keystep env throughput: per task and Panda mesh, median seconds per keystep split into plan / execute /
+observe, and scripted-expert episodes per minute. Prints a table and writes JSON.
+
+    python benchmarks/env_throughput.py --episodes 10 --out outputs/bench/env_throughput.json
+
+Both meshes run in the same process, task by task, so their ratio is meaningful on a noisy machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import gymnasium
+
+import sugar_envs
+
+MESHES = ("lowpoly", "full")
+PARTS = ("plan", "execute", "observe")
+
+
+def measure(task_id: str, mesh: str, episodes: int) -> dict:
+    env = gymnasium.make(task_id, robot_mesh=mesh)
+    env.reset(seed=10_000)  # warm-up: shader compilation, planner caches
+    per_keystep = {part: [] for part in PARTS}
+    successes, start = 0, time.perf_counter()
+    for seed in range(episodes):
+        env.reset(seed=seed)
+        for action in env.unwrapped.expert_keysteps():
+            _, _, terminated, truncated, info = env.step(action)
+            for part in PARTS:
+                per_keystep[part].append(getattr(env.unwrapped.timing, part))
+            if terminated or truncated:
+                break
+        successes += bool(info["success"])
+    elapsed = time.perf_counter() - start
+    env.close()
+    medians = {f"{part}_s": statistics.median(values) for part, values in per_keystep.items()}
+    return {"task": task_id, "mesh": mesh, "episodes": episodes, "success": successes,
+            "keysteps": len(per_keystep["plan"]), **medians,
+            "keystep_s": sum(medians.values()), "episodes_per_min": 60 * episodes / elapsed}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--tasks", nargs="*", default=None, help="default: every registered task")
+    parser.add_argument("--out", default="outputs/bench/env_throughput.json")
+    args = parser.parse_args()
+    tasks = args.tasks or sugar_envs.task_ids()
+    rows = [measure(task, mesh, args.episodes) for task in tasks for mesh in MESHES]
+    header = (f"{'task':<24} {'mesh':<8} {'plan ms':>8} {'exec ms':>8} {'obs ms':>8} {'keystep ms':>10} "
+              f"{'ep/min':>7} {'success':>8}")
+    print(header)
+    for r in rows:
+        print(f"{r['task']:<24} {r['mesh']:<8} {1000 * r['plan_s']:>8.1f} {1000 * r['execute_s']:>8.1f} "
+              f"{1000 * r['observe_s']:>8.1f} {1000 * r['keystep_s']:>10.1f} {r['episodes_per_min']:>7.1f} "
+              f"{r['success']:>4}/{r['episodes']}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"machine": platform.node(), "processor": platform.processor(), "python": platform.python_version(),
+            "note": "medians over every keystep of every episode; one process, both meshes back to back per task"}
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

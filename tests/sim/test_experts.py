@@ -1,0 +1,23 @@
+"""Scripted experts succeed: >= 48/50 seeds on variation 0 and >= 90% over all variations (slow)."""
+
+import gymnasium
+import pytest
+
+import sugar_envs
+from sugar_envs.__main__ import run_expert_episode
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+SEEDS = range(50)
+
+
+@pytest.mark.parametrize("task_id", sugar_envs.task_ids())
+def test_expert_success_rates(task_id):
+    env = gymnasium.make(task_id)
+    variations = env.unwrapped.spec_task.num_variations
+    first = sum(run_expert_episode(env, seed, 0)["success"] for seed in SEEDS)
+    episodes = max(50, 2 * variations)
+    mixed = sum(run_expert_episode(env, 1000 + i, i % variations)["success"] for i in range(episodes))
+    env.close()
+    print(f"{task_id}: variation 0 {first}/{len(SEEDS)}, all variations {mixed}/{episodes}")
+    assert first >= 48, f"{task_id}: expert solved {first}/50 seeds of variation 0"
+    assert mixed >= 0.9 * episodes, f"{task_id}: expert solved {mixed}/{episodes} over all variations"
