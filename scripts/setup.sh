@@ -72,7 +72,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! "$vpy" -c 'import sugar_env
 fi
 
 # --- system libraries -----------------------------------------------------------------------------------
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+if ! ldconfig -p 2>/dev/null | grep 'libusb-1.0.so.0' >/dev/null; then
     say "open3d needs libusb-1.0"
     apt_install libusb-1.0-0
 fi
