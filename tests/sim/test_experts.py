@@ -15,7 +15,7 @@ def test_expert_success_rates(task_id):
     env = gymnasium.make(task_id)
     variations = env.unwrapped.spec_task.num_variations
     first = sum(run_expert_episode(env, seed, 0)["success"] for seed in SEEDS)
-    episodes = max(50, 2 * variations)
+    episodes = max(50, 5 * variations)
     mixed = sum(run_expert_episode(env, 1000 + i, i % variations)["success"] for i in range(episodes))
     env.close()
     print(f"{task_id}: variation 0 {first}/{len(SEEDS)}, all variations {mixed}/{episodes}")
