@@ -1,0 +1,1 @@
+"""Behaviour cloning: the demo format, collection, the training dataset."""

@@ -1,0 +1,124 @@
+"""The behaviour-cloning dataset: one sample per (episode, keystep t) of the demo files (no simulator import).
+
+A sample pairs the observation at keystep t with the next keystep:
+
+================  ==========  =========================================================================
+key               shape       meaning
+================  ==========  =========================================================================
+``points``        (P, 6)      cloud at t, SUGAR-normalised: (xyz - c) / r, rgb * 2 - 1; P = ``num_points``
+                              points re-sampled at random (without replacement when there are enough)
+``centre``        (3,)        c = mean of the recorded points (world, m)
+``radius``        ()          r = max distance of a recorded point to c (m)
+``prev_action``   (8,)        gripper state at t: tool position (world, m), quaternion w x y z, open
+``target``        (8,)        keystep t + 1 (the action recorded at t), same layout
+``step``          ()          t (int64)
+``task_index``    ()          index of the task in ``dataset.tasks`` (int64)
+``instruction``   str         a random paraphrase when training, the first (evaluation) one otherwise
+``task``          str         task id
+================  ==========  =========================================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from sugar_policy.bc.demo_format import DemoFile, Episode, demo_path
+
+
+def normalise_cloud(xyz: np.ndarray, rgb01: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """SUGAR's normalisation of a (N, 3) cloud with rgb in [0, 1] -> ((N, 6) points, centre, radius)."""
+    centre = xyz.mean(axis=0)
+    radius = float(np.linalg.norm(xyz - centre, axis=1).max())
+    if radius <= 0:
+        raise ValueError("cannot normalise a cloud whose points all coincide")
+    points = np.concatenate([(xyz - centre) / radius, rgb01 * 2 - 1], axis=1).astype(np.float32)
+    return points, centre.astype(np.float32), radius
+
+
+def resample_indices(count: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    return rng.choice(count, size=num_points, replace=count < num_points)
+
+
+@dataclass(frozen=True)
+class _Item:
+    episode: int
+    step: int
+
+
+class KeystepDataset(Dataset):
+    """Keystep samples of the given tasks from a demo directory (``<task_id>.h5`` files)."""
+
+    def __init__(self, directory: str | Path, tasks: list[str] | tuple[str, ...], num_points: int = 4096,
+                 train: bool = True, seed: int = 0, max_demos: int | None = None, env_options: dict | None = None):
+        """
+        Args:
+            directory: demo directory written by ``sugar-bc collect``.
+            tasks: task ids to load (each needs its file); their order defines ``task_index``.
+            num_points: points per sample fed to the model.
+            train: sample paraphrases and re-sample points at random (else first paraphrase, fixed sampling).
+            seed: base seed of the per-sample random generator.
+            max_demos: use only the first ``max_demos`` episodes (by seed) of each task.
+            env_options: if given, files recorded with other env options are refused.
+        """
+        if not tasks:
+            raise ValueError("tasks must name at least one task")
+        if num_points < 1:
+            raise ValueError(f"num_points must be >= 1, got {num_points}")
+        self.tasks = tuple(tasks)
+        self.num_points, self.train, self.seed = num_points, train, seed
+        self.epoch = 0
+        self.episodes: list[Episode] = []
+        self.episode_task: list[int] = []
+        for task_index, task_id in enumerate(self.tasks):
+            with DemoFile(demo_path(directory, task_id), task_id=task_id, env_options=env_options) as demo:
+                seeds = demo.seeds[:max_demos] if max_demos is not None else demo.seeds
+                if max_demos is not None and len(seeds) < max_demos:
+                    raise ValueError(f"{demo.path} has {len(seeds)} demos, {max_demos} asked for")
+                for seed_ in seeds:
+                    self.episodes.append(demo.episode(seed_))
+                    self.episode_task.append(task_index)
+        self.items = [_Item(e, t) for e, episode in enumerate(self.episodes) for t in range(episode.num_keysteps)]
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the random draws (points, paraphrase) for a new pass over the data."""
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.items[index]
+        episode = self.episodes[item.episode]
+        rng = np.random.default_rng([self.seed, self.epoch if self.train else 0, index])
+        xyz = episode.xyz[item.step].astype(np.float32)
+        points, centre, radius = normalise_cloud(xyz, episode.rgb[item.step].astype(np.float32) / 255.0)
+        points = points[resample_indices(len(points), self.num_points, rng)]
+        instructions = episode.instructions
+        instruction = instructions[int(rng.integers(len(instructions)))] if self.train else instructions[0]
+        return {
+            "points": torch.from_numpy(points),
+            "centre": torch.from_numpy(centre),
+            "radius": torch.tensor(radius, dtype=torch.float32),
+            "prev_action": torch.from_numpy(episode.gripper[item.step].astype(np.float32)),
+            "target": torch.from_numpy(episode.actions[item.step].astype(np.float32)),
+            "step": torch.tensor(item.step, dtype=torch.int64),
+            "task_index": torch.tensor(self.episode_task[item.episode], dtype=torch.int64),
+            "instruction": instruction,
+            "task": self.tasks[self.episode_task[item.episode]],
+        }
+
+
+def collate_keysteps(samples: list[dict]) -> dict:
+    """Batch samples: tensors stacked to (B, ...), strings as lists."""
+    if not samples:
+        raise ValueError("cannot collate an empty batch")
+    batch = {}
+    for key, value in samples[0].items():
+        values = [s[key] for s in samples]
+        batch[key] = torch.stack(values) if isinstance(value, torch.Tensor) else values
+    return batch
