@@ -1,0 +1,138 @@
+"""The SUGAR manipulation policy: prompt tokens, heatmap action head and behaviour-cloning loss."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sugar_policy.model.config import ModelConfig
+from sugar_policy.model.transformer import PointEncoder, PromptDecoder, init_weights
+
+HEATMAP_TEMPERATURE = 0.1
+
+
+def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) quaternions w x y z -> (..., 3) roll, pitch, yaw (xyz convention)."""
+    q = F.normalize(q, dim=-1)
+    w, x, y, z = q.unbind(-1)
+    roll = torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = torch.asin((2 * (w * y - z * x)).clamp(-1, 1))
+    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return torch.stack([roll, pitch, yaw], dim=-1)
+
+
+def sinusoidal_table(length: int, dim: int) -> torch.Tensor:
+    position = torch.arange(length, dtype=torch.float32)[:, None]
+    frequency = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    table = torch.zeros(length, dim)
+    table[:, 0::2] = torch.sin(position * frequency)
+    table[:, 1::2] = torch.cos(position * frequency)[:, : dim // 2]
+    return table
+
+
+@dataclass
+class PolicyOutput:
+    position: torch.Tensor
+    """(B, 3) predicted tool position, world frame (m)."""
+    quaternion: torch.Tensor
+    """(B, 4) unit quaternion w x y z."""
+    open_logit: torch.Tensor
+    """(B,) gripper-open logit."""
+    heatmap: torch.Tensor
+    """(B, G) attention of the [act] token over the group centres."""
+
+    def action(self) -> torch.Tensor:
+        """(B, 8) keystep action: position, quaternion, openness in {0, 1}."""
+        return torch.cat([self.position, self.quaternion, (self.open_logit > 0).float()[:, None]], dim=1)
+
+
+class SugarPolicy(nn.Module):
+    """Point encoder + prompt decoder with [act], [pact], step and instruction prompts, and the action head."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        d = config.dim
+        self.encoder = PointEncoder(config)
+        self.decoder = PromptDecoder(config, self.encoder.norm)
+        self.text_proj = nn.Linear(config.text_dim, d)
+        self.text_pos = nn.Parameter(torch.zeros(1, config.max_text_tokens, d))
+        self.act_token = nn.Parameter(torch.zeros(1, 1, d))
+        self.prompt_pos = nn.Parameter(torch.zeros(1, 3, d))  # [act], [pact], step
+        self.pact_embed = nn.Sequential(nn.Linear(3 + 6, d), nn.GELU(), nn.Linear(d, d))
+        self.open_embed = nn.Embedding(2, d)
+        self.register_buffer("step_table", sinusoidal_table(config.max_steps, d), persistent=False)
+        self.step_proj = nn.Linear(d, d)
+        self.head = nn.Sequential(nn.Linear(2 * d, d), nn.GELU(), nn.Linear(d, 8))
+        self.apply(init_weights)
+        for parameter in (self.text_pos, self.act_token, self.prompt_pos):
+            nn.init.trunc_normal_(parameter, std=0.02)
+
+    def prompts(self, prev_action: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor, step: torch.Tensor,
+                text: torch.Tensor, text_padding: torch.Tensor):
+        """Prompt tokens (B, 3 + L, d), their positions and padding (B, 3 + L) from the gripper state
+        prev_action (B, 8, world), the cloud's centre (B, 3) and radius (B,), step (B,) and text (B, L, Dt)."""
+        b = prev_action.shape[0]
+        if text.shape[1] > self.config.max_text_tokens:
+            raise ValueError(f"instruction of {text.shape[1]} tokens exceeds max_text_tokens "
+                             f"{self.config.max_text_tokens}")
+        if int(step.max()) >= self.config.max_steps:
+            raise ValueError(f"step {int(step.max())} exceeds max_steps {self.config.max_steps}")
+        position = (prev_action[:, :3] - centre) / radius[:, None]
+        euler = quat_to_euler(prev_action[:, 3:7])
+        pact = self.pact_embed(torch.cat([position, euler.sin(), euler.cos()], dim=1))
+        pact = pact + self.open_embed((prev_action[:, 7] >= 0.5).long())
+        step_token = self.step_proj(self.step_table[step])
+        tokens = torch.cat([self.act_token.expand(b, -1, -1), pact[:, None], step_token[:, None],
+                            self.text_proj(text)], dim=1)
+        positions = torch.cat([self.prompt_pos.expand(b, -1, -1), self.text_pos[:, : text.shape[1]].expand(b, -1, -1)],
+                              dim=1)
+        padding = torch.cat([torch.zeros(b, 3, dtype=torch.bool, device=text.device), text_padding], dim=1)
+        return tokens, positions, padding
+
+    def forward(self, points: torch.Tensor, prev_action: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor,
+                step: torch.Tensor, text: torch.Tensor, text_padding: torch.Tensor,
+                centre_idx: torch.Tensor | None = None, group_idx: torch.Tensor | None = None) -> PolicyOutput:
+        """points (B, N, 6) normalised; prev_action (B, 8); centre (B, 3); radius (B,); step (B,);
+        text (B, L, Dt) with text_padding (B, L); optional grouping centre_idx (B, G), group_idx (B, G, S)."""
+        encoding = self.encoder(points, centre_idx, group_idx)
+        tokens, positions, padding = self.prompts(prev_action, centre, radius, step, text, text_padding)
+        act = self.decoder(tokens, positions, encoding, padding)[:, 0]  # B d
+        features = encoding.features  # B G d
+        similarity = F.cosine_similarity(features, act[:, None], dim=-1) / HEATMAP_TEMPERATURE
+        heatmap = similarity.softmax(dim=1)  # B G
+        anchor = (heatmap[..., None] * encoding.centres).sum(1)  # B 3, normalised coordinates
+        pooled = (heatmap[..., None] * features).sum(1)  # B d
+        out = self.head(torch.cat([act, pooled], dim=1))  # B 8
+        quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, 5:8]
+        position = (anchor + offset) * radius[:, None] + centre
+        return PolicyOutput(position=position, quaternion=quaternion, open_logit=open_logit, heatmap=heatmap)
+
+
+@dataclass
+class PolicyLoss:
+    total: torch.Tensor
+    position: torch.Tensor
+    rotation: torch.Tensor
+    openness: torch.Tensor
+
+    def scalars(self) -> dict[str, float]:
+        return {name: float(getattr(self, name).detach()) for name in ("total", "position", "rotation", "openness")}
+
+
+def policy_loss(output: PolicyOutput, target: torch.Tensor) -> PolicyLoss:
+    """SUGAR's loss against target keysteps (B, 8): position MSE (m) + sign-invariant quaternion MSE + BCE."""
+    position = F.mse_loss(output.position, target[:, :3])
+    goal = F.normalize(target[:, 3:7], dim=1)
+    rotation = torch.minimum(((output.quaternion - goal) ** 2).sum(1), ((output.quaternion + goal) ** 2).sum(1))
+    rotation = rotation.mean()
+    openness = F.binary_cross_entropy_with_logits(output.open_logit, (target[:, 7] >= 0.5).float())
+    return PolicyLoss(position + rotation + openness, position, rotation, openness)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
