@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-step setup for a fresh machine; a no-op where everything already works.
-#   - creates the virtual environment (.venv, or $SUGAR_VENV) and installs this package with its dev extras,
+#   - creates the virtual environment (.venv, or $SUGAR_VENV) and installs this package with its dev and fast
+#     extras (fast = fpsample, a C++ farthest point sampling built at install: needs g++ and cmake),
 #     taking the CPU build of torch where no NVIDIA driver is present;
 #   - installs the system library open3d needs (libusb-1.0-0) when it is missing;
 #   - checks that SAPIEN finds a render device and, only if not, installs a recent Mesa lavapipe
@@ -67,7 +68,7 @@ stamp="$venv/.sugar-install-stamp"
 want="$(cat "$root/pyproject.toml" | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! "$vpy" -c 'import sugar_envs' >/dev/null 2>&1; then
     say "installing sugar-bench and its dependencies into $venv"
-    pip install -q -e "$root[dev]" || die "pip install failed"
+    pip install -q -e "$root[dev,fast]" || die "pip install failed"
     echo "$want" > "$stamp"
 fi
 

@@ -2,6 +2,8 @@
 
 collect   record scripted-expert demonstrations into DIR/<task_id>.h5 (resumable, safe to interrupt)
 inspect   summarise a demo directory; --render draws an episode's clouds with the next keystep poses
+train     behaviour-clone the SUGAR policy on the demos of one or more tasks (torchrun for several processes)
+eval      run a trained policy on new scenes of each task and report success with 95% intervals
 """
 
 from __future__ import annotations
@@ -61,6 +63,44 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from sugar_policy.bc.train import TrainConfig, train
+
+    config = TrainConfig(tasks=_task_list(args.tasks), out=args.out, demos=args.demos, preset=args.preset,
+                         steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, data=args.data,
+                         variations=args.variations, init=args.init, num_workers=args.workers,
+                         save_every=args.save_every, device=args.device, warmup_steps=args.warmup_steps,
+                         time_budget_s=None if args.minutes is None else 60 * args.minutes,
+                         text_backend=args.text_backend, text_checkpoint=args.text_checkpoint,
+                         text_model_name=args.text_model_name, text_feature_dim=args.text_feature_dim)
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    last = train(config, resume=args.resume)
+    print(f"checkpoint {last}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sugar_policy.bc.collect import git_commit, parse_variations
+    from sugar_policy.bc.evaluate import evaluate_task, format_table, load_policy
+    from sugar_policy.bc.train import load_run_config
+
+    policy = load_policy(args.checkpoint, args.device)
+    run_dir = Path(args.checkpoint) if Path(args.checkpoint).is_dir() else Path(args.checkpoint).parent.parent
+    tasks = _task_list(args.tasks) if args.tasks else load_run_config(run_dir)[0].tasks
+    out = Path(args.out) if args.out else run_dir / "eval"
+    import sugar_envs
+
+    reports = [evaluate_task(policy, task, args.episodes, args.seed,
+                             parse_variations(args.variations, sugar_envs.get_task(task).num_variations),
+                             record=args.record, out=out, commit=git_commit()) for task in tasks]
+    print(format_table(reports))
+    print(f"per-task JSON in {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="sugar-bc", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -86,10 +126,46 @@ def main(argv: list[str] | None = None) -> int:
     i.add_argument("--seed", type=int, default=None, help="seed of the rendered episode (default: the first)")
     i.set_defaults(run=cmd_inspect)
 
+    t = commands.add_parser("train", help="behaviour-clone the SUGAR policy")
+    t.add_argument("--tasks", nargs="+", required=True, help="task ids, or 'all'")
+    t.add_argument("--demos", type=int, default=10, help="demos per task")
+    t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
+    t.add_argument("--steps", type=int, default=3000)
+    t.add_argument("--minutes", type=float, default=None, help="stop after this much training time")
+    t.add_argument("--batch-size", type=int, default=8)
+    t.add_argument("--lr", type=float, default=5e-4)
+    t.add_argument("--warmup-steps", type=int, default=100)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--data", default=None, help="demo directory (default: collect into the cache)")
+    t.add_argument("--variations", default="0", help="variations collected when --data is not given")
+    t.add_argument("--init", default=None, help="checkpoint to load by parameter name and shape")
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--workers", type=int, default=0, help="data-loader processes")
+    t.add_argument("--save-every", type=int, default=500)
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    t.add_argument("--text-backend", choices=("minilm", "openclip"), default="minilm")
+    t.add_argument("--text-checkpoint", default=None, help="text encoder weights (openclip: required)")
+    t.add_argument("--text-model-name", default=None, help="openclip model name, e.g. ViT-B-32")
+    t.add_argument("--text-feature-dim", type=int, default=None, help="openclip text feature size")
+    t.set_defaults(run=cmd_train)
+
+    e = commands.add_parser("eval", help="evaluate a trained policy on new scenes")
+    e.add_argument("--checkpoint", required=True, help="run directory or checkpoint file")
+    e.add_argument("--tasks", nargs="+", default=None, help="default: the tasks the policy was trained on")
+    e.add_argument("--episodes", type=int, default=25)
+    e.add_argument("--seed", type=int, default=200, help="episode i uses seed + i")
+    e.add_argument("--variations", default="0")
+    e.add_argument("--record", type=int, default=0, help="write a picture strip of the first N episodes")
+    e.add_argument("--out", default=None, help="JSON directory (default RUN_DIR/eval)")
+    e.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    e.set_defaults(run=cmd_eval)
+
     args = parser.parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as error:
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as error:
         print(f"sugar-bc {args.command}: error: {error}", file=sys.stderr)
         return 2
 

@@ -15,6 +15,8 @@ key               shape       meaning
 ``task_index``    ()          index of the task in ``dataset.tasks`` (int64)
 ``instruction``   str         a random paraphrase when training, the first (evaluation) one otherwise
 ``task``          str         task id
+``centre_idx``    (G,)        with ``grouping=(G, S)``: FPS centres of ``points`` (computed in the loader)
+``group_idx``     (G, S)      with ``grouping``: kNN members of each centre
 ================  ==========  =========================================================================
 """
 
@@ -28,6 +30,7 @@ import torch
 from torch.utils.data import Dataset
 
 from sugar_policy.bc.demo_format import DemoFile, Episode, demo_path
+from sugar_policy.model.grouping import group_cloud
 
 
 def normalise_cloud(xyz: np.ndarray, rgb01: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -44,6 +47,19 @@ def resample_indices(count: int, num_points: int, rng: np.random.Generator) -> n
     return rng.choice(count, size=num_points, replace=count < num_points)
 
 
+def prepare_cloud(xyz: np.ndarray, rgb01: np.ndarray, num_points: int, rng: np.random.Generator,
+                  grouping: tuple[int, int] | None = None) -> dict:
+    """Model input from an env cloud, shared by training and evaluation: normalised, re-sampled, grouped."""
+    points, centre, radius = normalise_cloud(xyz, rgb01)
+    points = points[resample_indices(len(points), num_points, rng)]
+    sample = {"points": torch.from_numpy(points), "centre": torch.from_numpy(centre),
+              "radius": torch.tensor(radius, dtype=torch.float32)}
+    if grouping is not None:
+        centres, members = group_cloud(points[:, :3], *grouping)
+        sample["centre_idx"], sample["group_idx"] = torch.from_numpy(centres), torch.from_numpy(members)
+    return sample
+
+
 @dataclass(frozen=True)
 class _Item:
     episode: int
@@ -54,7 +70,8 @@ class KeystepDataset(Dataset):
     """Keystep samples of the given tasks from a demo directory (``<task_id>.h5`` files)."""
 
     def __init__(self, directory: str | Path, tasks: list[str] | tuple[str, ...], num_points: int = 4096,
-                 train: bool = True, seed: int = 0, max_demos: int | None = None, env_options: dict | None = None):
+                 train: bool = True, seed: int = 0, max_demos: int | None = None, env_options: dict | None = None,
+                 grouping: tuple[int, int] | None = None):
         """
         Args:
             directory: demo directory written by ``sugar-bc collect``.
@@ -64,13 +81,14 @@ class KeystepDataset(Dataset):
             seed: base seed of the per-sample random generator.
             max_demos: use only the first ``max_demos`` episodes (by seed) of each task.
             env_options: if given, files recorded with other env options are refused.
+            grouping: (num_groups, group_size) to add the model's FPS/kNN grouping to each sample.
         """
         if not tasks:
             raise ValueError("tasks must name at least one task")
         if num_points < 1:
             raise ValueError(f"num_points must be >= 1, got {num_points}")
         self.tasks = tuple(tasks)
-        self.num_points, self.train, self.seed = num_points, train, seed
+        self.num_points, self.train, self.seed, self.grouping = num_points, train, seed, grouping
         self.epoch = 0
         self.episodes: list[Episode] = []
         self.episode_task: list[int] = []
@@ -95,15 +113,12 @@ class KeystepDataset(Dataset):
         item = self.items[index]
         episode = self.episodes[item.episode]
         rng = np.random.default_rng([self.seed, self.epoch if self.train else 0, index])
-        xyz = episode.xyz[item.step].astype(np.float32)
-        points, centre, radius = normalise_cloud(xyz, episode.rgb[item.step].astype(np.float32) / 255.0)
-        points = points[resample_indices(len(points), self.num_points, rng)]
+        cloud = prepare_cloud(episode.xyz[item.step].astype(np.float32),
+                              episode.rgb[item.step].astype(np.float32) / 255.0, self.num_points, rng, self.grouping)
         instructions = episode.instructions
         instruction = instructions[int(rng.integers(len(instructions)))] if self.train else instructions[0]
         return {
-            "points": torch.from_numpy(points),
-            "centre": torch.from_numpy(centre),
-            "radius": torch.tensor(radius, dtype=torch.float32),
+            **cloud,
             "prev_action": torch.from_numpy(episode.gripper[item.step].astype(np.float32)),
             "target": torch.from_numpy(episode.actions[item.step].astype(np.float32)),
             "step": torch.tensor(item.step, dtype=torch.int64),

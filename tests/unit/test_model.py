@@ -6,7 +6,13 @@ import torch
 from transforms3d.euler import quat2euler
 
 from sugar_policy.model.config import PRESETS, ModelConfig
-from sugar_policy.model.grouping import farthest_point_sample, group_cloud, group_cloud_torch, knn_indices
+from sugar_policy.model.grouping import (
+    farthest_point_sample,
+    farthest_point_sample_numpy,
+    group_cloud,
+    group_cloud_torch,
+    knn_indices,
+)
 from sugar_policy.model.policy import PolicyOutput, SugarPolicy, count_parameters, policy_loss, quat_to_euler
 
 TINY = ModelConfig(num_points=256, num_groups=32, group_size=16, dim=64, depth=3, heads=4,
@@ -28,7 +34,8 @@ def brute_force_fps(xyz, count):
 def test_fps_matches_brute_force_and_torch():
     xyz = np.random.default_rng(0).normal(size=(120, 3))
     reference = brute_force_fps(xyz, 12)
-    assert np.array_equal(farthest_point_sample(xyz, 12), reference)
+    assert np.array_equal(farthest_point_sample(xyz, 12), reference)  # fpsample where installed
+    assert np.array_equal(farthest_point_sample_numpy(xyz, 12), reference)
     torch_result = group_cloud_torch(torch.from_numpy(xyz)[None].float(), 12, 4)[0][0].numpy()
     assert np.array_equal(torch_result, reference)
     with pytest.raises(ValueError, match="cannot sample"):

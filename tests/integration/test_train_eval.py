@@ -1,0 +1,93 @@
+"""sugar-bc train / eval end to end on a tiny collection (CPU, seconds)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from sugar_policy.bc.collect import CollectConfig, collect
+from sugar_policy.bc.train import TrainConfig, load_matching_parameters, load_run_config, train
+from sugar_policy.cli import main as sugar_bc
+from sugar_policy.model.config import PRESETS
+from sugar_policy.model.policy import SugarPolicy
+
+pytestmark = pytest.mark.sim
+TASK = "SugarReachTarget-v0"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("demos")
+    collect(CollectConfig(tasks=(TASK,), demos=3, out=directory))
+    return directory
+
+
+def config(demos, out, **overrides):
+    values = dict(tasks=(TASK,), out=str(out), demos=3, steps=6, batch_size=2, data=str(demos), warmup_steps=2,
+                  log_every=2, save_every=3, seed=0)
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def test_train_writes_config_checkpoints_and_logs_and_resumes(demos, tmp_path):
+    run = tmp_path / "run"
+    train(config(demos, run))
+    train_config, model_config, env_options = load_run_config(run)
+    assert train_config.steps == 6 and model_config == PRESETS["cpu"] and env_options["robot_mesh"] == "lowpoly"
+    assert sorted(p.name for p in (run / "checkpoints").glob("*.pt")) == ["last.pt", "step_0000003.pt",
+                                                                          "step_0000006.pt"]
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("step,total") and [r.split(",")[0] for r in rows[1:]] == ["2", "4", "6"]
+    assert list((run / "tb").iterdir())
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train(config(demos, run))
+    with pytest.raises(ValueError, match="differs"):
+        train(config(demos, run, lr=1e-3, steps=8), resume=True)
+    train(config(demos, run, steps=8), resume=True)
+    assert torch.load(run / "checkpoints" / "last.pt", weights_only=True)["step"] == 8
+    assert (run / "metrics.csv").read_text().splitlines()[-1].split(",")[0] == "8"
+
+
+def test_same_seed_gives_the_same_weights(demos, tmp_path):
+    states = []
+    for name in ("a", "b"):
+        train(config(demos, tmp_path / name, steps=4))
+        states.append(torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=True)["model"])
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+def test_init_loads_parameters_by_name_and_shape(demos, tmp_path):
+    train(config(demos, tmp_path / "source", steps=2))
+    model = SugarPolicy(PRESETS["cpu"])
+    report = load_matching_parameters(model, tmp_path / "source" / "checkpoints" / "last.pt")
+    assert report["shape_mismatch"] == [] and report["not_in_checkpoint"] == []
+    other = SugarPolicy(PRESETS["cpu"].__class__(**{**PRESETS["cpu"].to_dict(), "pointnet_widths": (32, 64, 96)}))
+    report = load_matching_parameters(other, tmp_path / "source" / "checkpoints" / "last.pt")
+    assert "encoder.tokenizer.local_part.weight" in report["shape_mismatch"]
+    assert "encoder.blocks.0.attn.q.weight" in report["loaded"]
+    train(config(demos, tmp_path / "init", steps=2, init=str(tmp_path / "source" / "checkpoints" / "last.pt")))
+    assert json.loads((tmp_path / "init" / "init_report.json").read_text())["shape_mismatch"] == []
+
+
+def test_eval_writes_per_task_json_and_a_picture(demos, tmp_path, capsys):
+    train(config(demos, tmp_path / "run", steps=2))
+    assert sugar_bc(["eval", "--checkpoint", str(tmp_path / "run"), "--episodes", "2", "--seed", "200",
+                     "--record", "1"]) == 0
+    report = json.loads((tmp_path / "run" / "eval" / f"{TASK}.json").read_text())
+    assert report["episodes"] == 2 and report["seeds"] == [200, 201] and 0 <= report["ci95"][0] <= report["ci95"][1]
+    assert report["step"] == 2 and len(report["results"]) == 2
+    assert (tmp_path / "run" / "eval" / f"{TASK}_seed200.png").exists()
+    assert "95% CI" in capsys.readouterr().out
+
+
+def test_torchrun_two_gloo_ranks_stay_identical(demos, tmp_path):
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+               "-m", "sugar_policy.cli", "train", "--tasks", TASK, "--demos", "3", "--data", str(demos),
+               "--steps", "3", "--batch-size", "1", "--out", str(tmp_path / "ddp"), "--threads", "1",
+               "--device", "cpu"]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    checksums = json.loads((tmp_path / "ddp" / "ddp_sync.json").read_text())["checksums"]
+    assert len(checksums) == 2 and checksums[0] == checksums[1]

@@ -1,0 +1,39 @@
+import pytest
+import torch
+
+from sugar_policy.model.text import MiniLMTextEncoder, TextEncoderError, build_text_encoder
+
+
+@pytest.fixture(scope="module")
+def minilm():
+    return MiniLMTextEncoder()
+
+
+def test_minilm_gives_per_token_states_with_a_padding_mask(minilm):
+    tokens, padding = minilm.encode(["reach the red target", "pick up the maroon block and lift it up to the target"])
+    assert tokens.shape[0] == 2 and tokens.shape[2] == 384 and tokens.dtype == torch.float32
+    assert padding.shape == tokens.shape[:2] and padding.dtype == torch.bool
+    short = int((~padding[0]).sum())
+    assert 3 < short < int((~padding[1]).sum()) == tokens.shape[1]
+    assert torch.all(tokens[0, short:] == 0) and not padding[0, :short].any()
+
+
+def test_minilm_distinguishes_colours_and_caches_each_string(minilm):
+    red, _ = minilm.encode(["reach the red target"])
+    blue, _ = minilm.encode(["reach the blue target"])
+    assert not torch.allclose(red, blue)
+    assert "reach the red target" in minilm._cache
+    again, _ = minilm.encode(["reach the red target"])
+    assert torch.equal(red, again)
+
+
+def test_missing_backends_and_weights_raise_clear_errors(tmp_path):
+    with pytest.raises(TextEncoderError, match="unknown text backend"):
+        build_text_encoder("bert")
+    with pytest.raises(TextEncoderError, match="does not exist"):
+        build_text_encoder("minilm", checkpoint=str(tmp_path / "nowhere"))
+    with pytest.raises(TextEncoderError, match="model_name"):
+        build_text_encoder("openclip")
+    with pytest.raises(TextEncoderError, match="open-clip-torch|checkpoint"):
+        build_text_encoder("openclip", checkpoint=str(tmp_path / "missing.pt"), model_name="ViT-B-32",
+                           feature_dim=512)
