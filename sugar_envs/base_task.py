@@ -13,6 +13,7 @@ import sapien
 import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from transforms3d.quaternions import qmult
 
 from sugar_envs.cameras import shoulder_camera_configs
 from sugar_envs.colors import COLOURS
@@ -26,19 +27,7 @@ def top_down_quat(yaw: float) -> np.ndarray:
     """Tool pointing down, rotated by ``yaw`` (rad) about the world z axis, as w x y z."""
     half = yaw / 2.0
     yaw_q = np.array([np.cos(half), 0.0, 0.0, np.sin(half)])
-    return quat_multiply(yaw_q, DOWN_QUAT)
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of two w x y z quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ])
+    return qmult(yaw_q, DOWN_QUAT)
 
 
 def keystep(position, quaternion, gripper_open: bool) -> np.ndarray:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+from transforms3d.quaternions import qmult
 
 from sugar_policy.bc.demo_format import DemoFile, Episode, demo_path
 from sugar_policy.model.grouping import group_cloud
@@ -41,6 +42,26 @@ def normalise_cloud(xyz: np.ndarray, rgb01: np.ndarray) -> tuple[np.ndarray, np.
         raise ValueError("cannot normalise a cloud whose points all coincide")
     points = np.concatenate([(xyz - centre) / radius, rgb01 * 2 - 1], axis=1).astype(np.float32)
     return points, centre.astype(np.float32), radius
+
+
+def yaw_quaternion(angle: float) -> np.ndarray:
+    return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
+
+
+def rotate_sample_about_z(points: np.ndarray, centre: np.ndarray, actions: list[np.ndarray], angle: float):
+    """Rotate a normalised cloud (N, 6) and world-frame keystep actions (8,) by ``angle`` about the vertical
+    axis through the cloud centre: the whole scene, robot included, turns rigidly."""
+    c, s = np.cos(angle), np.sin(angle)
+    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32)
+    points = points.copy()
+    points[:, :3] = points[:, :3] @ rotation.T
+    turned = []
+    for action in actions:
+        action = action.astype(np.float32).copy()
+        action[:3] = rotation @ (action[:3] - centre) + centre
+        action[3:7] = qmult(yaw_quaternion(angle), action[3:7])
+        turned.append(action)
+    return points, turned
 
 
 def resample_indices(count: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -71,7 +92,7 @@ class KeystepDataset(Dataset):
 
     def __init__(self, directory: str | Path, tasks: list[str] | tuple[str, ...], num_points: int = 4096,
                  train: bool = True, seed: int = 0, max_demos: int | None = None, env_options: dict | None = None,
-                 grouping: tuple[int, int] | None = None):
+                 grouping: tuple[int, int] | None = None, yaw_augmentation: float = 0.0):
         """
         Args:
             directory: demo directory written by ``sugar-bc collect``.
@@ -82,13 +103,18 @@ class KeystepDataset(Dataset):
             max_demos: use only the first ``max_demos`` episodes (by seed) of each task.
             env_options: if given, files recorded with other env options are refused.
             grouping: (num_groups, group_size) to add the model's FPS/kNN grouping to each sample.
+            yaw_augmentation: when training, turn each sample's scene by a uniform angle in [-a, a] (rad) about
+                the vertical axis through its centre (cloud, gripper state and target together).
         """
         if not tasks:
             raise ValueError("tasks must name at least one task")
         if num_points < 1:
             raise ValueError(f"num_points must be >= 1, got {num_points}")
         self.tasks = tuple(tasks)
+        if not 0 <= yaw_augmentation <= np.pi:
+            raise ValueError(f"yaw_augmentation must be in [0, pi], got {yaw_augmentation}")
         self.num_points, self.train, self.seed, self.grouping = num_points, train, seed, grouping
+        self.yaw_augmentation = yaw_augmentation
         self.epoch = 0
         self.episodes: list[Episode] = []
         self.episode_task: list[int] = []
@@ -113,14 +139,24 @@ class KeystepDataset(Dataset):
         item = self.items[index]
         episode = self.episodes[item.episode]
         rng = np.random.default_rng([self.seed, self.epoch if self.train else 0, index])
-        cloud = prepare_cloud(episode.xyz[item.step].astype(np.float32),
-                              episode.rgb[item.step].astype(np.float32) / 255.0, self.num_points, rng, self.grouping)
+        xyz = episode.xyz[item.step].astype(np.float32)
+        rgb = episode.rgb[item.step].astype(np.float32) / 255.0
+        prev_action, target = episode.gripper[item.step], episode.actions[item.step]
+        if self.train and self.yaw_augmentation > 0:
+            # its own stream, so that turning a sample leaves its point re-sampling unchanged
+            angle = np.random.default_rng([self.seed, self.epoch, index, 1]).uniform(-self.yaw_augmentation,
+                                                                                  self.yaw_augmentation)
+            centre = xyz.mean(axis=0)
+            rotated, (prev_action, target) = rotate_sample_about_z(
+                np.concatenate([xyz - centre, rgb], axis=1), centre, [prev_action, target], angle)
+            xyz = rotated[:, :3] + centre
+        cloud = prepare_cloud(xyz, rgb, self.num_points, rng, self.grouping)
         instructions = episode.instructions
         instruction = instructions[int(rng.integers(len(instructions)))] if self.train else instructions[0]
         return {
             **cloud,
-            "prev_action": torch.from_numpy(episode.gripper[item.step].astype(np.float32)),
-            "target": torch.from_numpy(episode.actions[item.step].astype(np.float32)),
+            "prev_action": torch.from_numpy(np.asarray(prev_action, np.float32)),
+            "target": torch.from_numpy(np.asarray(target, np.float32)),
             "step": torch.tensor(item.step, dtype=torch.int64),
             "task_index": torch.tensor(self.episode_task[item.episode], dtype=torch.int64),
             "instruction": instruction,

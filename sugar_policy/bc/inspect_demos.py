@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from transforms3d.quaternions import quat2mat
 
 from sugar_policy.bc.demo_format import DemoFile, Episode, pending_parts
-from sugar_policy.geometry import quat_to_matrix
 
 GRIPPER_DRAW_LENGTH = 0.06
 """Length (m) of the drawn gripper axes."""
@@ -38,7 +38,7 @@ def summarise(directory: str | Path) -> str:
 
 def _draw_gripper(ax, action: np.ndarray) -> None:
     """The commanded tool pose: approach axis (z) black, closing axis (y) magenta, open = dot hollow."""
-    position, rotation = action[:3], quat_to_matrix(action[3:7])
+    position, rotation = action[:3], quat2mat(action[3:7] / np.linalg.norm(action[3:7]))
     for axis, colour in ((2, "black"), (1, "magenta")):
         tip = position + GRIPPER_DRAW_LENGTH * rotation[:, axis]
         ax.plot(*zip(position, tip, strict=True), color=colour, linewidth=2)

@@ -56,6 +56,8 @@ class TrainConfig:
     """Linear warm-up steps before the cosine decay."""
     grad_clip: float = 1.0
     """Gradient norm clip."""
+    yaw_augmentation: float = 0.0
+    """Turn each training scene rigidly by a uniform angle in [-a, a] rad about the vertical (0 = off)."""
     seed: int = 0
     """Seed of initialisation, sampling and augmentation."""
     data: str | None = None
@@ -245,7 +247,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     torch.manual_seed(config.seed)
     dataset = KeystepDataset(data_dir, config.tasks, num_points=model_config.num_points, train=True,
                              seed=config.seed, max_demos=config.demos, env_options=env_options,
-                             grouping=(model_config.num_groups, model_config.group_size))
+                             grouping=(model_config.num_groups, model_config.group_size),
+                             yaw_augmentation=config.yaw_augmentation)
     model = SugarPolicy(model_config).to(device)
     init_report = None
     if config.init is not None and not resume:

@@ -10,7 +10,6 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-
 try:  # optional C++ FPS (extra "fast"): the same indices, ~6x faster than the numpy loop
     import fpsample
 except ImportError:

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 import torch
+from transforms3d.quaternions import quat2mat
 
-from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps, normalise_cloud
+from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps, normalise_cloud, rotate_sample_about_z
 from sugar_policy.bc.demo_format import consolidate, file_metadata, write_part
 from tests.unit.test_demo_format import OPTIONS, TASK, make_episode
 
@@ -71,3 +72,31 @@ def test_missing_files_and_too_few_demos_raise(demo_dir):
     with pytest.raises(ValueError, match="has 2 demos, 5 asked"):
         KeystepDataset(demo_dir, [TASK], max_demos=5)
     assert len(KeystepDataset(demo_dir, [TASK], max_demos=1)) == 3
+
+
+def test_yaw_rotation_turns_cloud_gripper_and_target_together():
+    rng = np.random.default_rng(0)
+    centre = np.array([0.1, -0.2, 0.3], np.float32)
+    points = np.concatenate([rng.normal(size=(20, 3)), rng.uniform(size=(20, 3))], 1).astype(np.float32)
+    action = np.array([0.4, 0.1, 0.5, 0, 1, 0, 0, 1], np.float32)
+    turned_points, (turned,) = rotate_sample_about_z(points, centre, [action], np.pi / 2)
+    assert np.allclose(turned_points[:, 3:], points[:, 3:])  # colours untouched
+    assert np.allclose(turned_points[:, :2], np.stack([-points[:, 1], points[:, 0]], 1), atol=1e-6)
+    assert np.allclose(turned[:3] - centre, [-(0.1 + 0.2), 0.4 - 0.1, 0.5 - 0.3], atol=1e-6)
+    quarter = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    assert np.allclose(quat2mat(turned[3:7]), quarter @ quat2mat(action[3:7]), atol=1e-6)
+    assert turned[7] == 1
+
+
+def test_augmented_training_samples_keep_the_target_on_the_same_point(demo_dir):
+    plain = KeystepDataset(demo_dir, [TASK], num_points=16, train=True, seed=3)
+    turned = KeystepDataset(demo_dir, [TASK], num_points=16, train=True, seed=3, yaw_augmentation=np.pi)
+    a, b = plain[0], turned[0]
+    assert torch.equal(a["points"][:, 3:], b["points"][:, 3:])  # same resampling, same colours
+    world_a = a["points"][:, :3] * a["radius"] + a["centre"]
+    world_b = b["points"][:, :3] * b["radius"] + b["centre"]
+    dist_a = (world_a - a["target"][:3]).norm(dim=1)
+    dist_b = (world_b - b["target"][:3]).norm(dim=1)
+    assert torch.allclose(dist_a, dist_b, atol=1e-4) and not torch.allclose(world_a, world_b)
+    with pytest.raises(ValueError, match="yaw_augmentation"):
+        KeystepDataset(demo_dir, [TASK], yaw_augmentation=4.0)

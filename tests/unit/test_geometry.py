@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from transforms3d.quaternions import quat2mat
 
-from sugar_envs.base_task import DOWN_QUAT, keystep, quat_multiply, sample_separated, top_down_quat
+from sugar_envs.base_task import DOWN_QUAT, keystep, sample_separated, top_down_quat
 from sugar_envs.tasks.pick_lift import grasp_yaw
 
 
@@ -12,13 +12,6 @@ def test_top_down_quaternion_points_the_tool_down_and_turns_its_fingers_by_yaw()
         assert np.allclose(rotation[:, 2], [0, 0, -1])  # tool z axis = approach direction
         assert np.allclose(rotation[:, 1], [np.sin(yaw), -np.cos(yaw), 0], atol=1e-9)
     assert np.allclose(top_down_quat(0.0), DOWN_QUAT)
-
-
-def test_quaternion_product_matches_rotation_matrices():
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(size=4), rng.normal(size=4)
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    assert np.allclose(quat2mat(quat_multiply(a, b)), quat2mat(a) @ quat2mat(b))
 
 
 def test_grasp_yaw_is_equivalent_modulo_quarter_turns_and_near_zero():
