@@ -13,7 +13,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps
 from sugar_policy.model.config import PRESETS, ModelConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
 from sugar_policy.model.text import build_text_encoder
+from sugar_policy.strict import reject_unknown_keys
 
 CONFIG_FILE = "config.json"
 LAST_CHECKPOINT = "last.pt"
@@ -104,10 +105,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown train config key(s) {unknown}; known: {sorted(known)}")
+        """Strict: unknown keys are errors."""
+        reject_unknown_keys(cls, values, "train config")
         return cls(**{**values, "tasks": tuple(values["tasks"])})
 
 

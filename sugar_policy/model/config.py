@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
+
+from sugar_policy.strict import reject_unknown_keys
 
 
 @dataclass(frozen=True)
@@ -59,10 +61,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, values: dict) -> ModelConfig:
         """Strict: unknown keys are errors."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown model config key(s) {unknown}; known: {sorted(known)}")
+        reject_unknown_keys(cls, values, "model config")
         values = dict(values)
         if "pointnet_widths" in values:
             values["pointnet_widths"] = tuple(values["pointnet_widths"])
