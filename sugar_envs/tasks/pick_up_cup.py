@@ -1,0 +1,115 @@
+"""Pick up cup.
+
+**Task description:** grasp the cup of the named colour by its rim and lift it; a cup of another colour is a
+distractor. Cups are hollow and open at the top: a wall of ``CUP_WALL_SEGMENTS`` convex boxes on a disc bottom.
+
+**Instructions:** "pick up the {c} cup" / "grasp the {c} cup and lift it" / "lift the {c} cup".
+
+**Randomisations:** the task (both cups) is placed at a uniform spot of ``TASK_LOW``..``TASK_HIGH`` with a
+uniform z-rotation in ±pi; in the task frame the two cups stand ``CUP_SPACING`` (>= 10 cm) apart with a uniform
+spin each; target colour = ``COLOURS[variation]``, distractor a random other colour.
+
+**Success conditions:** the target cup is grasped AND its bottom is more than ``LIFT_CLEARANCE`` above the
+table (lifted clear of where it stood).
+
+**Keysteps (expert):** 1. above the rim on the side away from the distractor, open; 2. down around the wall,
+close; 3. lift straight up by ``LIFT_HEIGHT``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sapien
+import torch
+from transforms3d.euler import euler2quat
+
+from sugar_envs.base_task import SugarTaskEnv, keystep, other_colour_indices, set_actor_colour, top_down_quat
+from sugar_envs.colors import COLOURS
+from sugar_envs.registry import register_task
+from sugar_envs.shapes import add_disc, add_tube
+
+CUP_OUTER_RADIUS = 0.035
+"""Cup outer radius (m): a 7 cm mug-sized cup."""
+CUP_WALL = 0.005
+"""Wall thickness (m)."""
+CUP_HEIGHT = 0.09
+CUP_BOTTOM = 0.008
+"""Thickness of the cup's bottom disc (m)."""
+CUP_WALL_SEGMENTS = 16
+CUP_DENSITY = 700.0
+"""kg/m^3 (plastic-like): about 110 g per cup."""
+CUP_FRICTION = 1.0
+CUP_SPACING = 0.14
+"""Distance (m) between the two cup centres (the issue asks for at least 10 cm)."""
+TASK_LOW = (-0.12, -0.15)
+TASK_HIGH = (0.12, 0.15)
+"""Workspace box (m) of the task centre (the midpoint between the cups)."""
+GRASP_DEPTH = 0.025
+"""How far (m) below the rim the tool centre goes: the finger pads hold the top of the wall."""
+PRE_GRASP_HEIGHT = 0.08
+"""Height (m) of the pre-grasp above the grasp pose."""
+LIFT_HEIGHT = 0.12
+LIFT_CLEARANCE = 0.03
+"""The cup counts as lifted once its bottom is this far (m) above the table."""
+
+
+def wrap_half_turn(angle: float) -> float:
+    """Angle folded into [-pi/2, pi/2): a parallel gripper is the same after a half turn."""
+    return (angle + np.pi / 2) % np.pi - np.pi / 2
+
+
+@register_task(
+    "SugarPickUpCup-v0",
+    keystep_limit=3,
+    variations=len(COLOURS),
+    instructions=("pick up the {c} cup", "grasp the {c} cup and lift it", "lift the {c} cup"),
+)
+class PickUpCup(SugarTaskEnv):
+    def _load_scene(self, options: dict):
+        super()._load_scene(options)
+        friction = sapien.pysapien.physx.PhysxMaterial(CUP_FRICTION, CUP_FRICTION, 0.0)
+        self.cups = []
+        for index in range(2):
+            builder = self.scene.create_actor_builder()
+            colour = sapien.render.RenderMaterial(base_color=[1, 1, 1, 1])
+            add_tube(builder, CUP_OUTER_RADIUS - CUP_WALL, CUP_OUTER_RADIUS, CUP_HEIGHT,
+                     segments=CUP_WALL_SEGMENTS, material=colour, physical_material=friction, density=CUP_DENSITY)
+            add_disc(builder, CUP_OUTER_RADIUS - CUP_WALL / 2, CUP_BOTTOM, material=colour,
+                     physical_material=friction, density=CUP_DENSITY)
+            builder.initial_pose = sapien.Pose(p=[0.2 * index, 0.3, 0])
+            self.cups.append(builder.build(name=f"cup_{index}"))
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        super()._initialize_episode(env_idx, options)
+        centre = self.rng.uniform(TASK_LOW, TASK_HIGH)
+        yaw = self.rng.uniform(-np.pi, np.pi)
+        offset = CUP_SPACING / 2 * np.array([np.cos(yaw), np.sin(yaw)])
+        colours = [self.variation, *other_colour_indices(self.rng, self.variation, 1)]
+        for cup, side, colour in zip(self.cups, (1, -1), colours, strict=True):
+            spin = self.rng.uniform(-np.pi, np.pi)
+            cup.set_pose(sapien.Pose(p=[*(centre + side * offset), 0.0], q=euler2quat(0, 0, spin)))
+            set_actor_colour(cup, COLOURS[colour].rgb)
+
+    @property
+    def target(self):
+        return self.cups[0]
+
+    def evaluate(self) -> dict:
+        grasped = self.agent.is_grasping(self.target)
+        lifted = self.target.pose.p[:, 2] > LIFT_CLEARANCE
+        return {"success": grasped & lifted, "grasped": grasped, "lifted": lifted}
+
+    def expert_keysteps(self) -> list[np.ndarray]:
+        cup = self.actor_position(self.target)
+        away = cup[:2] - self.actor_position(self.cups[1])[:2]
+        away /= np.linalg.norm(away)
+        # the wall point facing away from the distractor: the outer finger cannot touch the other cup
+        rim = cup + np.array([*(away * (CUP_OUTER_RADIUS - CUP_WALL / 2)), CUP_HEIGHT - GRASP_DEPTH])
+        # fingers close along the tool's y axis: turn it radial so the pads squeeze the wall
+        quat = top_down_quat(wrap_half_turn(np.arctan2(away[1], away[0]) - np.pi / 2))
+        up = np.array([0.0, 0.0, 1.0])
+        return [
+            keystep(rim + PRE_GRASP_HEIGHT * up, quat, gripper_open=True),
+            keystep(rim, quat, gripper_open=False),
+            keystep(rim + LIFT_HEIGHT * up, quat, gripper_open=False),
+        ]
