@@ -23,6 +23,7 @@ import sapien
 import torch
 from transforms3d.euler import euler2quat
 
+from sugar_envs.approach import wrap_half_turn
 from sugar_envs.base_task import SugarTaskEnv, keystep, other_colour_indices, set_actor_colour, top_down_quat
 from sugar_envs.colors import COLOURS
 from sugar_envs.registry import register_task
@@ -51,11 +52,6 @@ PRE_GRASP_HEIGHT = 0.08
 LIFT_HEIGHT = 0.12
 LIFT_CLEARANCE = 0.03
 """The cup counts as lifted once its bottom is this far (m) above the table."""
-
-
-def wrap_half_turn(angle: float) -> float:
-    """Angle folded into [-pi/2, pi/2): a parallel gripper is the same after a half turn."""
-    return (angle + np.pi / 2) % np.pi - np.pi / 2
 
 
 @register_task(

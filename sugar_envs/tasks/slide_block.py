@@ -26,6 +26,7 @@ import torch
 from mani_skill.utils.building import actors
 from transforms3d.euler import euler2quat
 
+from sugar_envs.approach import open_fingers_clear, tool_yaw, wrap_quarter_turn
 from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
 from sugar_envs.registry import register_task
 
@@ -51,8 +52,6 @@ BEHIND_DISTANCES = np.arange(0.06, 0.151, 0.01)
 """Candidate distances (m) of the start point behind the block centre; the expert takes the first that clears."""
 APPROACH_CLEARANCE = 0.01
 """Margin (m) the approach keeps from the block, above and sideways."""
-OPEN_FINGER_REACH = 0.05
-"""Half span (m) of the open fingertips along the tool's y axis (8 cm opening plus the fingers)."""
 
 
 @register_task(
@@ -95,61 +94,20 @@ class SlideBlock(SugarTaskEnv):
         direction = (target - block)[:2] / np.linalg.norm((target - block)[:2])
         # a flat side of the closed fingers square to the push (their outline is about square), turned as
         # little as possible: small turns keep the arm's reach and the screw path near a straight line
-        yaw = tool_yaw(self.agent.tcp.pose.q[0].cpu().numpy())
+        tool, yaw = self.tcp_position(), tool_yaw(self.agent.tcp.pose.q[0].cpu().numpy())
         push_yaw = yaw + wrap_quarter_turn(np.arctan2(direction[1], direction[0]) - yaw)
+
+        def start(distance: float) -> np.ndarray:
+            return np.array([*(block[:2] - distance * direction), PUSH_HEIGHT])
+
+        # the block's corners reach sqrt(2) half sides from its centre
         behind = next((d for d in BEHIND_DISTANCES
-                       if self._approach_clears(block, block[:2] - d * direction, yaw, push_yaw)),
+                       if open_fingers_clear(tool, yaw, start(d), push_yaw, block, np.sqrt(2) * BLOCK_HALF_SIZE,
+                                             2 * BLOCK_HALF_SIZE, APPROACH_CLEARANCE)),
                       BEHIND_DISTANCES[-1])
         end = target[:2] - (BLOCK_HALF_SIZE + PUSHER_HALF_WIDTH) * direction
         quat = top_down_quat(push_yaw)
         return [
-            keystep([*(block[:2] - behind * direction), PUSH_HEIGHT], quat, gripper_open=False),
+            keystep(start(behind), quat, gripper_open=False),
             keystep([*end, PUSH_HEIGHT], quat, gripper_open=False),
         ]
-
-    def _approach_clears(self, block: np.ndarray, start_xy: np.ndarray, yaw: float, goal_yaw: float) -> bool:
-        """Whether the open fingers, on the planner's screw path from the tool's pose down to ``start_xy``, miss
-        the block."""
-        tool = self.tcp_position()
-        goal = np.array([*start_xy, PUSH_HEIGHT])
-        fractions = np.linspace(0.0, 1.0, 50)
-        path = screw_path(tool, yaw, goal, goal_yaw, fractions)
-        low = path[:, 2] < 2 * BLOCK_HALF_SIZE + APPROACH_CLEARANCE
-        # fingertips span the tool's y axis; the block's corners reach sqrt(2) half sides from its centre
-        finger_angle = yaw + fractions * (goal_yaw - yaw) + np.pi / 2
-        finger_axis = np.stack([np.cos(finger_angle), np.sin(finger_angle)], axis=1)
-        offset = block[:2] - path[:, :2]
-        along = np.clip(np.sum(offset * finger_axis, axis=1), -OPEN_FINGER_REACH, OPEN_FINGER_REACH)
-        gap = np.linalg.norm(offset - along[:, None] * finger_axis, axis=1)
-        near = gap < np.sqrt(2) * BLOCK_HALF_SIZE + APPROACH_CLEARANCE
-        return not np.any(low & near)
-
-
-def wrap_quarter_turn(angle: float) -> float:
-    """Angle folded into [-pi/4, pi/4)."""
-    return (angle + np.pi / 4) % (np.pi / 2) - np.pi / 4
-
-
-def tool_yaw(quat) -> float:
-    """Yaw (rad) of a top-down tool orientation (w x y z): the angle of its x axis in the world xy plane."""
-    w, x, y, z = quat
-    return float(np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
-
-
-def screw_path(start: np.ndarray, start_yaw: float, goal: np.ndarray, goal_yaw: float,
-               fractions: np.ndarray) -> np.ndarray:
-    """(F, 3) tool positions of a screw motion (constant twist, as mplib's screw planner) turning the tool by
-    ``goal_yaw - start_yaw`` about a vertical axis: an arc about the axis, with a linear height change."""
-    turn = goal_yaw - start_yaw
-    heights = start[2] + fractions * (goal[2] - start[2])
-    if abs(turn) < 1e-6:
-        return np.column_stack([start[:2] + fractions[:, None] * (goal[:2] - start[:2]), heights])
-    rotation = rotation_2d(turn)
-    # the fixed point c of the planar motion: goal = c + R (start - c)
-    centre = np.linalg.solve(np.eye(2) - rotation, goal[:2] - rotation @ start[:2])
-    points = np.stack([centre + rotation_2d(turn * f) @ (start[:2] - centre) for f in fractions])
-    return np.column_stack([points, heights])
-
-
-def rotation_2d(angle: float) -> np.ndarray:
-    return np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
