@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
+from transforms3d.euler import euler2quat
 
 from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
 from sugar_envs.colors import COLOURS
@@ -114,7 +115,7 @@ class PushButton(SugarTaskEnv):
         super()._initialize_episode(env_idx, options)
         centre = self.rng.uniform(TASK_LOW, TASK_HIGH)
         self.yaw = self.rng.uniform(-np.pi, np.pi)
-        self.button.set_pose(sapien.Pose(p=[*centre, 0.0], q=[np.cos(self.yaw / 2), 0, 0, np.sin(self.yaw / 2)]))
+        self.button.set_pose(sapien.Pose(p=[*centre, 0.0], q=euler2quat(0, 0, self.yaw)))
         self.button.set_qpos(torch.zeros(1, 1))
         self.button.set_qvel(torch.zeros(1, 1))
         self.base_material.set_base_color([*BUTTON_COLOURS[self.variation].rgb, 1.0])
