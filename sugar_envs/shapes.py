@@ -24,7 +24,8 @@ def add_tube(builder, inner_radius: float, outer_radius: float, height: float, *
     """Add an open vertical tube (``segments`` wall boxes) from z = ``bottom`` to ``bottom + height``.
 
     Each box spans the wall thickness and, tangentially, the outer circumference's chord, so neighbouring boxes
-    overlap on the inside and the wall has no gaps. ``material`` is the render colour (None: no visual).
+    overlap on the inside and the wall has no gaps. ``material`` is the render colour of box visuals (None: no
+    visual; ``tube_mesh_file`` gives a smoother, single visual).
     """
     if not 0 < inner_radius < outer_radius:
         raise ValueError(f"need 0 < inner_radius < outer_radius, got {inner_radius}, {outer_radius}")
@@ -49,14 +50,32 @@ def add_disc(builder, radius: float, thickness: float, *, bottom: float = 0.0, m
 
 
 def cone_mesh_file(radius: float, height: float, sections: int = 24) -> Path:
-    """Path of a cached OBJ of an upright cone (base disc at z = 0, apex at ``height``), written once."""
-    path = cache_dir() / "shapes" / f"cone_r{radius:.4f}_h{height:.4f}_s{sections}.obj"
-    if not path.exists():
-        import trimesh
+    """Path of a cached OBJ of an upright cone (base disc at z = 0, apex at ``height``)."""
+    import trimesh
 
+    return _cached_mesh(f"cone_r{radius:.4f}_h{height:.4f}_s{sections}",
+                        lambda: trimesh.creation.cone(radius=radius, height=height, sections=sections))
+
+
+def tube_mesh_file(inner_radius: float, outer_radius: float, height: float, sections: int = 32) -> Path:
+    """Path of a cached OBJ of an open upright tube from z = 0 to ``height``: one visual instead of one box per
+    wall segment, which renders faster."""
+    import trimesh
+
+    def make():
+        mesh = trimesh.creation.annulus(r_min=inner_radius, r_max=outer_radius, height=height, sections=sections)
+        mesh.apply_translation([0, 0, height / 2])
+        return mesh
+
+    return _cached_mesh(f"tube_r{inner_radius:.4f}_R{outer_radius:.4f}_h{height:.4f}_s{sections}", make)
+
+
+def _cached_mesh(key: str, make) -> Path:
+    """Write ``make()`` once per cache directory as ``shapes/<key>.obj`` and return the path."""
+    path = cache_dir() / "shapes" / f"{key}.obj"
+    if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-        mesh = trimesh.creation.cone(radius=radius, height=height, sections=sections)
         temporary = path.with_suffix(f".{os.getpid()}.obj")
-        mesh.export(temporary)
+        make().export(temporary)
         temporary.replace(path)  # atomic: parallel processes never read a half-written file
     return path

@@ -27,7 +27,7 @@ from sugar_envs.approach import wrap_half_turn
 from sugar_envs.base_task import SugarTaskEnv, keystep, other_colour_indices, set_actor_colour, top_down_quat
 from sugar_envs.colors import COLOURS
 from sugar_envs.registry import register_task
-from sugar_envs.shapes import add_disc, add_tube
+from sugar_envs.shapes import add_disc, add_tube, tube_mesh_file
 
 CUP_OUTER_RADIUS = 0.035
 """Cup outer radius (m): a 7 cm mug-sized cup."""
@@ -69,7 +69,9 @@ class PickUpCup(SugarTaskEnv):
             builder = self.scene.create_actor_builder()
             colour = sapien.render.RenderMaterial(base_color=[1, 1, 1, 1])
             add_tube(builder, CUP_OUTER_RADIUS - CUP_WALL, CUP_OUTER_RADIUS, CUP_HEIGHT,
-                     segments=CUP_WALL_SEGMENTS, material=colour, physical_material=friction, density=CUP_DENSITY)
+                     segments=CUP_WALL_SEGMENTS, physical_material=friction, density=CUP_DENSITY)
+            builder.add_visual_from_file(str(tube_mesh_file(CUP_OUTER_RADIUS - CUP_WALL, CUP_OUTER_RADIUS,
+                                                            CUP_HEIGHT)), material=colour)
             add_disc(builder, CUP_OUTER_RADIUS - CUP_WALL / 2, CUP_BOTTOM, material=colour,
                      physical_material=friction, density=CUP_DENSITY)
             builder.initial_pose = sapien.Pose(p=[0.2 * index, 0.3, 0])

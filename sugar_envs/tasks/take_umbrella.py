@@ -29,7 +29,7 @@ from transforms3d.euler import euler2quat
 from sugar_envs.approach import open_fingers_clear, tool_yaw
 from sugar_envs.base_task import SugarTaskEnv, keystep
 from sugar_envs.registry import register_task
-from sugar_envs.shapes import CYLINDER_UPRIGHT, add_disc, add_tube, cone_mesh_file
+from sugar_envs.shapes import CYLINDER_UPRIGHT, add_disc, add_tube, cone_mesh_file, tube_mesh_file
 
 STAND_INNER_RADIUS = 0.035
 STAND_OUTER_RADIUS = 0.043
@@ -87,8 +87,9 @@ class TakeUmbrella(SugarTaskEnv):
         super()._load_scene(options)
         builder = self.scene.create_actor_builder()
         stand_colour = sapien.render.RenderMaterial(base_color=list(STAND_COLOUR))
-        add_tube(builder, STAND_INNER_RADIUS, STAND_OUTER_RADIUS, STAND_HEIGHT, segments=STAND_SEGMENTS,
-                 material=stand_colour)
+        add_tube(builder, STAND_INNER_RADIUS, STAND_OUTER_RADIUS, STAND_HEIGHT, segments=STAND_SEGMENTS)
+        builder.add_visual_from_file(str(tube_mesh_file(STAND_INNER_RADIUS, STAND_OUTER_RADIUS, STAND_HEIGHT)),
+                                     material=stand_colour)
         add_disc(builder, STAND_INNER_RADIUS, STAND_FLOOR, material=stand_colour)
         builder.initial_pose = sapien.Pose(p=[0, 0.4, 0])
         self.stand = builder.build_kinematic(name="umbrella_stand")
