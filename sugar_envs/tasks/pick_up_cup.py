@@ -12,8 +12,8 @@ spin each; target colour = ``COLOURS[variation]``, distractor a random other col
 **Success conditions:** the target cup is grasped AND its bottom is more than ``LIFT_CLEARANCE`` above the
 table (lifted clear of where it stood).
 
-**Keysteps (expert):** 1. above the rim on the side away from the distractor, open; 2. down around the wall,
-close; 3. lift straight up by ``LIFT_HEIGHT``.
+**Keysteps (expert):** 1. above the rim, on the side nearest the robot that faces away from the distractor,
+open; 2. down around the wall, close; 3. lift straight up by ``LIFT_HEIGHT``.
 """
 
 from __future__ import annotations
@@ -23,10 +23,11 @@ import sapien
 import torch
 from transforms3d.euler import euler2quat
 
-from sugar_envs.approach import wrap_half_turn
+from sugar_envs.approach import tool_yaw, wrap_half_turn
 from sugar_envs.base_task import SugarTaskEnv, keystep, other_colour_indices, set_actor_colour, top_down_quat
 from sugar_envs.colors import COLOURS
 from sugar_envs.registry import register_task
+from sugar_envs.robot import BASE_POSE
 from sugar_envs.shapes import add_disc, add_tube, tube_mesh_file
 
 CUP_OUTER_RADIUS = 0.035
@@ -43,10 +44,12 @@ CUP_FRICTION = 1.0
 CUP_SPACING = 0.14
 """Distance (m) between the two cup centres (the issue asks for at least 10 cm)."""
 TASK_LOW = (-0.12, -0.15)
-TASK_HIGH = (0.12, 0.15)
+TASK_HIGH = (0.08, 0.15)
 """Workspace box (m) of the task centre (the midpoint between the cups)."""
 GRASP_DEPTH = 0.025
 """How far (m) below the rim the tool centre goes: the finger pads hold the top of the wall."""
+GRASP_SIDES = 16
+"""Candidate wall points (evenly spaced directions around the cup) for the expert's grasp."""
 PRE_GRASP_HEIGHT = 0.08
 """Height (m) of the pre-grasp above the grasp pose."""
 LIFT_HEIGHT = 0.12
@@ -99,15 +102,26 @@ class PickUpCup(SugarTaskEnv):
 
     def expert_keysteps(self) -> list[np.ndarray]:
         cup = self.actor_position(self.target)
-        away = cup[:2] - self.actor_position(self.cups[1])[:2]
-        away /= np.linalg.norm(away)
-        # the wall point facing away from the distractor: the outer finger cannot touch the other cup
-        rim = cup + np.array([*(away * (CUP_OUTER_RADIUS - CUP_WALL / 2)), CUP_HEIGHT - GRASP_DEPTH])
-        # fingers close along the tool's y axis: turn it radial so the pads squeeze the wall
-        quat = top_down_quat(wrap_half_turn(np.arctan2(away[1], away[0]) - np.pi / 2))
+        side = self._grasp_side(cup, self.actor_position(self.cups[1]))
+        rim = cup + np.array([*(side * (CUP_OUTER_RADIUS - CUP_WALL / 2)), CUP_HEIGHT - GRASP_DEPTH])
+        # fingers close along the tool's y axis: turn it radial so the pads squeeze the wall, by the smaller of
+        # the two turns that do (the gripper is symmetric)
+        yaw = tool_yaw(self.agent.tcp.pose.q[0].cpu().numpy())
+        quat = top_down_quat(yaw + wrap_half_turn(np.arctan2(side[1], side[0]) - np.pi / 2 - yaw))
         up = np.array([0.0, 0.0, 1.0])
         return [
             keystep(rim + PRE_GRASP_HEIGHT * up, quat, gripper_open=True),
             keystep(rim, quat, gripper_open=False),
             keystep(rim + LIFT_HEIGHT * up, quat, gripper_open=False),
         ]
+
+    def _grasp_side(self, cup: np.ndarray, distractor: np.ndarray) -> np.ndarray:
+        """Unit xy direction from the cup's centre to the wall point to grasp: facing at least a right angle away
+        from the distractor (the outer finger then stays clear of it), and of those the nearest to the robot's
+        base (the arm reaches it most easily)."""
+        angles = np.linspace(-np.pi, np.pi, GRASP_SIDES, endpoint=False)
+        sides = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        towards_distractor = (distractor - cup)[:2]
+        sides = sides[sides @ towards_distractor <= 0]
+        distance_to_base = np.linalg.norm(cup[:2] + CUP_OUTER_RADIUS * sides - BASE_POSE.p[:2], axis=1)
+        return sides[np.argmin(distance_to_base)]

@@ -24,6 +24,7 @@ import sapien
 import torch
 from transforms3d.euler import euler2quat
 
+from sugar_envs.approach import tool_yaw, wrap_quarter_turn
 from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
 from sugar_envs.colors import COLOURS
 from sugar_envs.registry import register_task
@@ -153,7 +154,9 @@ class PushButton(SugarTaskEnv):
 
     def expert_keysteps(self) -> list[np.ndarray]:
         cap = self.plunger.pose.p[0].cpu().numpy().astype(float)
-        quat = top_down_quat(self.yaw)
+        # closed fingers square to the housing, turned as little as possible (both outlines are about square)
+        yaw = tool_yaw(self.agent.tcp.pose.q[0].cpu().numpy())
+        quat = top_down_quat(yaw + wrap_quarter_turn(self.yaw - yaw))
         return [
             keystep(cap + [0, 0, PRE_PRESS_HEIGHT], quat, gripper_open=False),
             keystep(cap - [0, 0, PRESS_DEPTH], quat, gripper_open=False),
