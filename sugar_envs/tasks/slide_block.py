@@ -36,10 +36,10 @@ TARGET_HALF_SIZE = 0.035
 """Half side (m) of the green target square."""
 TARGET_THICKNESS = 0.001
 TARGET_COLOUR = (0.0, 0.8, 0.0, 1.0)
-PUSH_DISTANCE = 0.12
+PUSH_DISTANCE = 0.1
 """Block centre to target centre (m) at reset."""
-TASK_LOW = (-0.1, -0.12)
-TASK_HIGH = (-0.04, 0.12)
+TASK_LOW = (-0.09, -0.12)
+TASK_HIGH = (-0.03, 0.12)
 """Workspace box (m) of the midpoint between block and target."""
 SUCCESS_DISTANCE = 0.025
 ON_TABLE_HEIGHT = BLOCK_HALF_SIZE + 0.01
@@ -48,7 +48,7 @@ PUSH_HEIGHT = 0.02
 PUSHER_HALF_WIDTH = 0.02
 """Half thickness (m) of the closed fingers along the push plus the block's coasting once the push stops: the
 expert stops the tool this far plus half the block short of the target centre."""
-BEHIND_DISTANCES = np.arange(0.06, 0.151, 0.01)
+BEHIND_DISTANCES = np.arange(0.06, 0.181, 0.01)
 """Candidate distances (m) of the start point behind the block centre; the expert takes the first that clears."""
 APPROACH_CLEARANCE = 0.01
 """Margin (m) the approach keeps from the block, above and sideways."""
