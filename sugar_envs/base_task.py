@@ -20,7 +20,8 @@ from sugar_envs.colors import COLOURS
 from sugar_envs.robot import BASE_POSE, REST_QPOS, ROBOT_UIDS
 
 DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
-"""Tool pointing straight down (w x y z), fingers closing along world y: the Panda's rest orientation."""
+"""Tool pointing straight down (w x y z), fingers closing along world y (the rest pose is a quarter turn from it:
+``top_down_quat(pi / 2)``)."""
 
 
 def top_down_quat(yaw: float) -> np.ndarray:
