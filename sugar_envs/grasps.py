@@ -13,7 +13,7 @@ from transforms3d.quaternions import mat2quat
 
 from sugar_envs.robot import BASE_POSE
 
-MIN_APPROACH_OFFSET = np.deg2rad(15)
+MIN_APPROACH_OFFSET = np.deg2rad(20)
 """Smallest angle (rad) between a horizontal approach and the base-to-target line that the screw motion handles."""
 
 
@@ -21,6 +21,16 @@ def approach_offset(approach, target) -> float:
     """Signed angle (rad, counter-clockwise positive) from the base-to-``target`` line to ``approach``."""
     radial = np.asarray(target, float)[:2] - BASE_POSE.p[:2]
     return float(np.arctan2(np.cross(radial, approach[:2]), np.dot(radial, approach[:2])))
+
+
+def reachable_approach(approach, target) -> np.ndarray:
+    """``approach`` turned (about z) just enough to be ``MIN_APPROACH_OFFSET`` off the base-to-target line."""
+    offset = approach_offset(approach, target)
+    if abs(offset) >= MIN_APPROACH_OFFSET:
+        return np.asarray(approach, float)
+    turn = np.copysign(MIN_APPROACH_OFFSET, offset if offset != 0 else 1.0) - offset
+    c, s = np.cos(turn), np.sin(turn)
+    return np.array([c * approach[0] - s * approach[1], s * approach[0] + c * approach[1], 0.0])
 
 
 def camera_up_for(approach, target) -> bool:

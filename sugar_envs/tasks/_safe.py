@@ -26,8 +26,8 @@ ROOF_BOTTOM = 0.48
 SHELF_NAMES = ("bottom", "middle", "top")
 SHELF_ORDINALS = ("first", "second", "third")
 
-NOTE_HALF = (0.08, 0.0325, 0.01)
-"""Half sizes (m) of a stack of bank notes: 16 x 6.5 x 2 cm (length along its x, width along y)."""
+NOTE_HALF = (0.08, 0.03, 0.01)
+"""Half sizes (m) of a stack of bank notes: 16 x 6 x 2 cm (length along its x, width along y)."""
 NOTE_DENSITY = 400.0
 """kg/m^3: about 80 g a stack."""
 ON_SHELF_TOLERANCE = 0.01
