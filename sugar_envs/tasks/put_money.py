@@ -42,8 +42,8 @@ from sugar_envs.tasks._safe import (
 
 FACING_AT_ZERO = 3 * np.pi / 4
 """Direction (rad, world) the opening faces at task rotation 0: 45 deg left of facing the robot."""
-TASK_LOW = (0.06, -0.08)
-TASK_HIGH = (0.14, 0.08)
+TASK_LOW = (0.1, -0.08)
+TASK_HIGH = (0.15, 0.08)
 NOTE_DISTANCE = (0.2, 0.26)
 """Range (m) of the notes' centre distance in front of the opening."""
 NOTE_LATERAL = 0.05

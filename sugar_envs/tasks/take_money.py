@@ -43,10 +43,10 @@ from sugar_envs.tasks._safe import (
     world_to_safe,
 )
 
-TASK_CENTRE = np.array([-0.04, 0.0])
-STANDOFF = 0.12
+TASK_CENTRE = np.array([0.03, 0.0])
+STANDOFF = 0.15
 """Distance (m) from ``TASK_CENTRE`` to the front of the safe, along the opening's normal."""
-TASK_JITTER = 0.04
+TASK_JITTER = 0.03
 PROTRUSION = 0.03
 """How far (m) each stack sticks out of the opening: the fingers close on it without touching the shelf."""
 NOTE_LATERAL = 0.03
