@@ -56,7 +56,7 @@ RESTING_HEIGHT = 0.015
 
 PRE_GRASP_DISTANCE = 0.1
 """Distance (m) of the pre-grasp from the handle, back along the horizontal approach."""
-LIFT_CLEARANCE = 0.05
+LIFT_CLEARANCE = 0.12
 """Height (m) of the blade tip above the block once lifted."""
 RELEASE_HEIGHT = 0.016
 """Height (m) of the tool above the board top when the gripper opens (fingertips and blade edge just clear)."""
