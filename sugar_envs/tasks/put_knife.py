@@ -47,8 +47,8 @@ BLOCK_HEIGHT = 0.11
 BOARD_HALF = (0.15, 0.1, 0.01)
 BOARD_DISTANCE = 0.23
 """Distance (m) between the block and the board centre, along the task frame's y axis."""
-TASK_LOW = (-0.08, -0.08)
-TASK_HIGH = (0.05, 0.08)
+TASK_LOW = (-0.1, -0.08)
+TASK_HIGH = (0.02, 0.08)
 
 BOARD_MARGIN = 0.01
 RESTING_HEIGHT = 0.015
