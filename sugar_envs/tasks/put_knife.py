@@ -27,6 +27,7 @@ from sugar_envs.assets import add_box, grip_material, new_builder, rotate_z, yaw
 from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
 from sugar_envs.grasps import MIN_APPROACH_OFFSET, approach_offset, camera_up_for, horizontal_quat
 from sugar_envs.registry import register_task
+from sugar_envs.robot import BASE_POSE
 
 BLADE_HALF = (0.0015, 0.0125, 0.06)
 """Blade half sizes (m): thickness along the knife's x, width along y, length along z (the knife's axis)."""
@@ -47,8 +48,8 @@ BLOCK_HEIGHT = 0.11
 BOARD_HALF = (0.15, 0.1, 0.01)
 BOARD_DISTANCE = 0.23
 """Distance (m) between the block and the board centre, along the task frame's y axis."""
-TASK_LOW = (-0.1, -0.08)
-TASK_HIGH = (0.02, 0.08)
+TASK_LOW = (-0.08, -0.08)
+TASK_HIGH = (0.04, 0.08)
 
 BOARD_MARGIN = 0.01
 RESTING_HEIGHT = 0.015
@@ -58,6 +59,8 @@ PRE_GRASP_DISTANCE = 0.1
 """Distance (m) of the pre-grasp from the handle, back along the horizontal approach."""
 LIFT_CLEARANCE = 0.12
 """Height (m) of the blade tip above the block once lifted."""
+PLACE_SHIFT = 0.04
+"""The knife's middle is put this far (m) from the board centre towards the robot's base, easier to reach."""
 RELEASE_HEIGHT = 0.016
 """Height (m) of the tool above the board top when the gripper opens (fingertips and blade edge just clear)."""
 
@@ -139,10 +142,12 @@ class PutKnife(SugarTaskEnv):
         grasp_quat = horizontal_quat(approach, handle)
         lift = handle + [0, 0, BLOCK_HEIGHT + LIFT_CLEARANCE - BLOCK_FLOOR]
         # pitched down about the fingers' axis, the knife lies along the approach with the blade behind the
-        # handle (flat, or on its edge from where it tips flat): put its middle on the board centre
+        # handle (flat, or on its edge from where it tips flat): put its middle near the board centre
         yaw = np.arctan2(approach[1], approach[0]) + (0.0 if camera_up_for(approach, handle) else np.pi)
         place_quat = top_down_quat(yaw)
-        place = board + HANDLE_CENTRE * approach + [0, 0, BOARD_HALF[2] + RELEASE_HEIGHT]
+        to_base = np.array([*(BASE_POSE.p[:2] - board[:2]), 0.0])
+        middle = board + PLACE_SHIFT * to_base / np.linalg.norm(to_base)
+        place = middle + HANDLE_CENTRE * approach + [0, 0, BOARD_HALF[2] + RELEASE_HEIGHT]
         return [
             keystep(handle - PRE_GRASP_DISTANCE * approach, grasp_quat, gripper_open=True),
             keystep(handle, grasp_quat, gripper_open=False),
