@@ -13,7 +13,7 @@ board" / "move the knife from the holder to the chopping board".
 **Success conditions:** the knife's middle is over the board (inside its footprint less ``BOARD_MARGIN``) and
 less than ``RESTING_HEIGHT`` above the board top, AND the knife is not grasped.
 
-**Keysteps (expert):** 1. beside the handle, gripper horizontal, open (approaching whichever handle side faces
+**Keysteps (expert):** 1. behind and above the handle, gripper horizontal, open (approaching whichever handle side faces
 the robot most); 2. at the handle, close; 3. lift the knife straight up out of the block; 4. over the board,
 gripper pitched to point down so the knife lies along the board, release.
 """
@@ -57,6 +57,9 @@ RESTING_HEIGHT = 0.015
 
 PRE_GRASP_DISTANCE = 0.1
 """Distance (m) of the pre-grasp from the handle, back along the horizontal approach."""
+PRE_GRASP_RISE = 0.08
+"""Height (m) of the pre-grasp above the handle: the arm reaches it clear of the knife, then slides down and in
+(the open fingers pass either side of the handle)."""
 LIFT_CLEARANCE = 0.12
 """Height (m) of the blade tip above the block once lifted."""
 PLACE_SHIFT = 0.04
@@ -149,7 +152,7 @@ class PutKnife(SugarTaskEnv):
         middle = board + PLACE_SHIFT * to_base / np.linalg.norm(to_base)
         place = middle + HANDLE_CENTRE * approach + [0, 0, BOARD_HALF[2] + RELEASE_HEIGHT]
         return [
-            keystep(handle - PRE_GRASP_DISTANCE * approach, grasp_quat, gripper_open=True),
+            keystep(handle - PRE_GRASP_DISTANCE * approach + [0, 0, PRE_GRASP_RISE], grasp_quat, gripper_open=True),
             keystep(handle, grasp_quat, gripper_open=False),
             keystep(lift, grasp_quat, gripper_open=False),
             keystep(place, place_quat, gripper_open=True),
