@@ -209,12 +209,20 @@ def collect_task(config: CollectConfig, task_id: str, executor: ProcessPoolExecu
                           float(np.mean(seconds)) if seconds else 0.0, path.stat().st_size)
 
 
+def _single_threaded_worker() -> None:
+    # one core per worker: lavapipe and OpenMP otherwise each spread over every core and the workers thrash
+    # (on 2 cores, 2 workers gave no speed-up over 1 without this)
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
 def collect(config: CollectConfig) -> list[TaskReport]:
     """Collect every task of ``config``; returns one report per task."""
     Path(config.out).mkdir(parents=True, exist_ok=True)
     executor = None
     if config.workers > 1:
-        executor = ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn"))
+        executor = ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn"),
+                                       initializer=_single_threaded_worker)
     try:
         return [collect_task(config, task_id, executor) for task_id in config.tasks]
     finally:
