@@ -10,10 +10,10 @@ import numpy as np
 import sapien
 from transforms3d.euler import euler2quat
 
+from sugar_envs.shapes import CYLINDER_UPRIGHT
+
 GRIP_FRICTION = 1.0
 """Static and dynamic friction of objects the gripper holds (paper, glass, plastic handles)."""
-VERTICAL_CYLINDER = euler2quat(0, -np.pi / 2, 0)
-"""Rotation taking SAPIEN's cylinder axis (local x) to the vertical."""
 
 
 def new_builder(scene, initial_position=(0.0, 0.0, 0.0)):
@@ -41,7 +41,7 @@ def add_box(builder, half_size, position, rgb, density: float = 1000.0, quat=(1.
 def add_vertical_cylinder(builder, radius: float, half_height: float, position, rgb, density: float = 1000.0,
                           material=None, collision: bool = True) -> None:
     """An upright cylinder part (collision and visual) centred at ``position``."""
-    pose = sapien.Pose(p=list(position), q=list(VERTICAL_CYLINDER))
+    pose = sapien.Pose(p=list(position), q=list(CYLINDER_UPRIGHT))
     if collision:
         builder.add_cylinder_collision(pose=pose, radius=radius, half_length=half_height, density=density,
                                        material=material)

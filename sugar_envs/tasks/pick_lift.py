@@ -23,6 +23,7 @@ import torch
 from mani_skill.utils.building import actors
 from transforms3d.euler import euler2quat, quat2euler
 
+from sugar_envs.approach import wrap_quarter_turn
 from sugar_envs.base_task import (
     SugarTaskEnv,
     keystep,
@@ -45,11 +46,6 @@ ZONE_HIGH = (0.1, 0.2, 0.3)
 PRE_GRASP_HEIGHT = 0.1
 """Height (m) above the cube centre of the pre-grasp keystep."""
 LIFT_HEIGHT = 0.12
-
-
-def grasp_yaw(cube_yaw: float) -> float:
-    """Gripper yaw closing on a pair of cube faces, chosen in [-pi/4, pi/4) to keep the wrist near rest."""
-    return (cube_yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
 
 
 @register_task(
@@ -93,7 +89,8 @@ class PickLift(SugarTaskEnv):
     def expert_keysteps(self) -> list[np.ndarray]:
         cube = self.actor_position(self.target)
         yaw = quat2euler(self.target.pose.q[0].cpu().numpy())[2]
-        quat = top_down_quat(grasp_yaw(yaw))
+        # any quarter turn closes on a pair of faces: take the one in [-pi/4, pi/4), near the rest wrist
+        quat = top_down_quat(wrap_quarter_turn(yaw))
         up = np.array([0.0, 0.0, 1.0])
         return [
             keystep(cube + PRE_GRASP_HEIGHT * up, quat, gripper_open=True),

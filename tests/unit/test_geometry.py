@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from transforms3d.quaternions import quat2mat
 
+from sugar_envs.approach import wrap_quarter_turn
 from sugar_envs.base_task import DOWN_QUAT, keystep, sample_separated, top_down_quat
-from sugar_envs.tasks.pick_lift import grasp_yaw
 
 
 def test_top_down_quaternion_points_the_tool_down_and_turns_its_fingers_by_yaw():
@@ -14,9 +14,9 @@ def test_top_down_quaternion_points_the_tool_down_and_turns_its_fingers_by_yaw()
     assert np.allclose(top_down_quat(0.0), DOWN_QUAT)
 
 
-def test_grasp_yaw_is_equivalent_modulo_quarter_turns_and_near_zero():
+def test_quarter_turn_wrap_is_equivalent_modulo_quarter_turns_and_near_zero():
     for yaw in np.linspace(-np.pi, np.pi, 37):
-        g = grasp_yaw(yaw)
+        g = wrap_quarter_turn(yaw)
         assert -np.pi / 4 <= g < np.pi / 4
         turns = (yaw - g) / (np.pi / 2)
         assert abs(turns - round(turns)) < 1e-9
