@@ -67,7 +67,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from sugar_policy.bc.train import TrainConfig, train
 
     config = TrainConfig(tasks=_task_list(args.tasks), out=args.out, demos=args.demos, preset=args.preset,
-                         steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, data=args.data,
+                         steps=args.steps, batch_size=args.batch_size,
+                         lr=TrainConfig.lr if args.lr is None else args.lr, seed=args.seed, data=args.data,
                          variations=args.variations, init=args.init, num_workers=args.workers,
                          save_every=args.save_every, device=args.device, warmup_steps=args.warmup_steps,
                          yaw_augmentation=args.yaw_augmentation,
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--steps", type=int, default=3000)
     t.add_argument("--minutes", type=float, default=None, help="stop after this much training time")
     t.add_argument("--batch-size", type=int, default=8)
-    t.add_argument("--lr", type=float, default=5e-4)
+    t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
     t.add_argument("--warmup-steps", type=int, default=100)
     t.add_argument("--yaw-augmentation", type=float, default=0.0,
                    help="max angle (rad) of a random rigid turn of each training scene about the vertical")

@@ -49,8 +49,9 @@ class TrainConfig:
     """Optimiser steps."""
     batch_size: int = 8
     """Samples per step (per process under torchrun)."""
-    lr: float = 5e-4
-    """Peak learning rate (SUGAR: 5e-5 from scratch, 2e-5 pretrained, for 200k steps; short runs need more)."""
+    lr: float = 1e-4
+    """Peak learning rate (SUGAR: 5e-5 from scratch, 2e-5 pretrained, for 200k steps; 1e-4 did best of
+    1e-4 / 5e-4 in 10-demo runs of 1.5-4k steps)."""
     weight_decay: float = 0.05
     """AdamW weight decay (not on biases, norms, tokens or embeddings)."""
     warmup_steps: int = 100
