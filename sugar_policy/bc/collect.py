@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -155,6 +157,37 @@ def _attempt(task_id: str, seed: int, variation: int, env_options: dict, out: st
     return seed, episode is not None, time.perf_counter() - start
 
 
+class InterruptLatch:
+    """Ctrl-C raises KeyboardInterrupt as usual and is also remembered: Python prints and drops an interrupt that
+    lands in a callback (a weakref finaliser run inside a simulator step), so the collection loop re-raises a
+    remembered one between episodes instead of running to the end."""
+
+    def __enter__(self) -> InterruptLatch:
+        self.hit = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.hit = True
+        raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.hit:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _serial_attempts(jobs: list[tuple], latch: InterruptLatch):
+    for job in jobs:
+        latch.check()
+        yield _attempt(*job)
+
+
 def collect_task(config: CollectConfig, task_id: str, executor: ProcessPoolExecutor | None) -> TaskReport:
     from sugar_envs import __version__, get_task
 
@@ -164,7 +197,7 @@ def collect_task(config: CollectConfig, task_id: str, executor: ProcessPoolExecu
     metadata = file_metadata(task_id, env_options, __version__, git_commit())
     max_failures = config.max_failures if config.max_failures is not None else max(10, config.demos)
     out = Path(config.out)
-    with WriterLock(out, task_id):
+    with WriterLock(out, task_id), InterruptLatch() as latch:
         if pending_parts(out, task_id):  # an earlier run was killed: its finished episodes come first
             consolidate(out, task_id, metadata)
         existing: set[int] = set()
@@ -185,14 +218,15 @@ def collect_task(config: CollectConfig, task_id: str, executor: ProcessPoolExecu
                     attempt += 1
                 jobs = [(task_id, s, v, env_options, str(out), metadata) for s, v in batch]
                 results = (executor.map(_attempt, *zip(*jobs, strict=True)) if executor is not None
-                           else (_attempt(*job) for job in jobs))
-                for seed, succeeded, took in sorted(results):
+                           else _serial_attempts(jobs, latch))
+                for seed, succeeded, took in results:  # in seed order, as they finish (bar per episode)
                     if not succeeded:
                         failures += 1
                     elif len(existing | accepted) < config.demos:
                         accepted.add(seed)
                         seconds.append(took)
                         bar.update(1)
+                latch.check()
                 if failures > max_failures:
                     raise RuntimeError(f"{task_id}: the expert failed {failures} times (limit {max_failures}); "
                                        f"kept {len(existing | accepted)} of {config.demos} demos")

@@ -113,3 +113,25 @@ def test_a_second_writer_is_refused(tmp_path):
 def test_metadata_records_the_env_options_as_json():
     meta = metadata()
     assert json.loads(meta["env_options"]) == OPTIONS and meta["task_version"] == 0
+
+
+def test_an_interrupt_dropped_inside_a_callback_is_raised_again():
+    import os
+    import signal
+    import time
+    import weakref
+
+    from sugar_policy.bc.collect import InterruptLatch
+
+    class Thing:
+        pass
+
+    previous = signal.getsignal(signal.SIGINT)
+    with InterruptLatch() as latch:
+        latch.check()  # nothing yet
+        thing = Thing()
+        weakref.finalize(thing, lambda: (os.kill(os.getpid(), signal.SIGINT), time.sleep(1)))
+        del thing  # the finaliser's KeyboardInterrupt is printed and dropped by Python
+        with pytest.raises(KeyboardInterrupt):
+            latch.check()
+    assert signal.getsignal(signal.SIGINT) is previous
