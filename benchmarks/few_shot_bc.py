@@ -5,7 +5,8 @@ evaluate it closed-loop, then print a table (one row per draw, then mean and std
 
 With 10 demos, which distractors the draw happens to contain matters as much as the recipe, so one draw is not
 a measurement. Every draw gets the same recipe and the same evaluation episodes. Each draw lives in
-``<out>/seed_<S>/`` (demos, run, eval); a re-run skips finished draws and resumes an unfinished training.
+``<out>/seed_<S>/`` (demos, run, eval); a re-run skips finished draws, resumes an unfinished training,
+re-evaluates when the episodes change and refuses a draw trained with another recipe.
 """
 
 from __future__ import annotations
@@ -15,40 +16,43 @@ import json
 import platform
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
 from sugar_policy.bc.collect import CollectConfig, collect, git_commit
 from sugar_policy.bc.evaluate import evaluate_task, load_policy
-from sugar_policy.bc.train import CONFIG_FILE, TrainConfig, train
+from sugar_policy.bc.train import CONFIG_FILE, TrainConfig, load_run_config, train
 
 TRAIN_REPORT = "train_report.json"
 
 
 def run_draw(args: argparse.Namespace, demo_seed: int) -> dict:
     root = Path(args.out) / f"seed_{demo_seed}"
-    eval_file = root / "eval" / f"{args.task}.json"
-    if eval_file.exists():
-        return {"demo_seed": demo_seed, **json.loads((root / TRAIN_REPORT).read_text()),
-                "eval": json.loads(eval_file.read_text())}
-    collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=root / "demos", seed=demo_seed))
-    run_dir = root / "run"
-    report_file = root / TRAIN_REPORT
+    run_dir, report_file = root / "run", root / TRAIN_REPORT
+    config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
+                         steps=args.steps, lr=args.lr, seed=args.train_seed, data=str(root / "demos"),
+                         time_budget_s=60 * args.minutes)
+    saved = load_run_config(run_dir)[0] if (run_dir / CONFIG_FILE).exists() else None
+    if saved is not None and replace(saved, out=config.out, data=config.data) != config:
+        raise SystemExit(f"{run_dir} was trained with another recipe; choose another --out")
     if not report_file.exists():
-        config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
-                             steps=args.steps, lr=args.lr, seed=args.train_seed, data=str(root / "demos"),
-                             time_budget_s=60 * args.minutes)
+        collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=root / "demos", seed=demo_seed))
         start = time.perf_counter()
-        train(config, resume=(run_dir / CONFIG_FILE).exists())
+        train(config, resume=saved is not None)
         step = torch.load(run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)["step"]
         report = {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step}
         tmp = root / f".{TRAIN_REPORT}.tmp"
         tmp.write_text(json.dumps(report))
         tmp.replace(report_file)
-    policy = load_policy(run_dir, "cpu")
-    result = evaluate_task(policy, args.task, args.episodes, args.eval_seed, [0], out=root / "eval",
-                           commit=git_commit())
+    eval_file = root / "eval" / f"{args.task}.json"
+    wanted_seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
+    if eval_file.exists() and json.loads(eval_file.read_text())["seeds"] == wanted_seeds:
+        result = json.loads(eval_file.read_text())
+    else:
+        result = evaluate_task(load_policy(run_dir, "cpu"), args.task, args.episodes, args.eval_seed, [0],
+                               out=root / "eval", commit=git_commit())
     return {"demo_seed": demo_seed, **json.loads(report_file.read_text()), "eval": result}
 
 
