@@ -4,6 +4,7 @@ collect   record scripted-expert demonstrations into DIR/<task_id>.h5 (resumable
 inspect   summarise a demo directory; --render draws an episode's clouds with the next keystep poses
 train     behaviour-clone the SUGAR policy on the demos of one or more tasks (torchrun for several processes)
 eval      run a trained policy on new scenes of each task and report success with 95% intervals
+heldout   teacher-forced keystep errors of a trained policy on held-out demos (no simulator)
 """
 
 from __future__ import annotations
@@ -103,6 +104,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_heldout(args: argparse.Namespace) -> int:
+    from sugar_policy.bc.evaluate import load_policy
+    from sugar_policy.bc.heldout import format_errors, keystep_errors, write_report
+    from sugar_policy.bc.train import load_run_config
+
+    policy = load_policy(args.checkpoint, args.device)
+    run_dir = Path(args.checkpoint) if Path(args.checkpoint).is_dir() else Path(args.checkpoint).parent.parent
+    tasks = _task_list(args.tasks) if args.tasks else load_run_config(run_dir)[0].tasks
+    out = Path(args.out) if args.out else run_dir / "heldout"
+    for task in tasks:
+        report = keystep_errors(policy, args.data, task)
+        print(format_errors(report))
+        print(f"wrote {write_report(report, out)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="sugar-bc", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -165,6 +182,14 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out", default=None, help="JSON directory (default RUN_DIR/eval)")
     e.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     e.set_defaults(run=cmd_eval)
+
+    h = commands.add_parser("heldout", help="teacher-forced keystep errors on held-out demos (no simulator)")
+    h.add_argument("--checkpoint", required=True, help="run directory or checkpoint file")
+    h.add_argument("--data", required=True, help="demo directory of held-out demos (other seeds than training)")
+    h.add_argument("--tasks", nargs="+", default=None, help="default: the tasks the policy was trained on")
+    h.add_argument("--out", default=None, help="JSON directory (default RUN_DIR/heldout)")
+    h.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    h.set_defaults(run=cmd_heldout)
 
     args = parser.parse_args(argv)
     try:

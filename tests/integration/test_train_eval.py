@@ -91,3 +91,15 @@ def test_torchrun_two_gloo_ranks_stay_identical(demos, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     checksums = json.loads((tmp_path / "ddp" / "ddp_sync.json").read_text())["checksums"]
     assert len(checksums) == 2 and checksums[0] == checksums[1]
+
+
+def test_heldout_reports_per_keystep_errors(demos, tmp_path, capsys):
+    train(config(demos, tmp_path / "run", steps=2))
+    assert sugar_bc(["heldout", "--checkpoint", str(tmp_path / "run"), "--data", str(demos)]) == 0
+    report = json.loads((tmp_path / "run" / "heldout" / f"{TASK}.json").read_text())
+    assert report["demos"] == 3 and report["step"] == 2 and [r["keystep"] for r in report["keysteps"]] == [0]
+    row = report["keysteps"][0]
+    assert row["samples"] == 3 and 0 <= row["within_1cm"] <= row["within_2cm"] <= 1
+    assert row["position_median_cm"] > 0 and 0 <= row["rotation_median_deg"] <= 180
+    assert "pos cm" in capsys.readouterr().out
+    assert sugar_bc(["heldout", "--checkpoint", str(tmp_path / "run"), "--data", str(tmp_path / "nowhere")]) == 2

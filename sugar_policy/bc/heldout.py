@@ -1,0 +1,66 @@
+"""Teacher-forced errors of a trained policy on held-out expert demos (``sugar-bc heldout``), no simulator.
+
+Each keystep of each held-out demo is fed to the policy with the expert's observation and gripper state; the
+predicted keystep is compared with the expert's. Per task and keystep index: median position error, the share
+within 1 and 2 cm, median orientation error (degrees, sign-invariant) and gripper-openness accuracy. This tells
+which keystep of a chained task limits it, without running episodes; it does not replace ``sugar-bc eval``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps
+from sugar_policy.bc.evaluate import LoadedPolicy
+
+
+def keystep_errors(policy: LoadedPolicy, data: str | Path, task_id: str, batch_size: int = 16) -> dict:
+    """Per-keystep error summary of ``policy`` on every demo of ``task_id`` in ``data``."""
+    config = policy.model_config
+    dataset = KeystepDataset(data, [task_id], num_points=config.num_points, train=False,
+                             env_options=policy.env_options, grouping=(config.num_groups, config.group_size))
+    errors: dict[int, list[tuple[float, float, bool]]] = {}
+    for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collate_keysteps):
+        text, padding = policy.text_encoder.encode(batch["instruction"], policy.device)
+        t = {k: v.to(policy.device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        with torch.no_grad():
+            out = policy.model(t["points"], t["prev_action"], t["centre"], t["radius"], t["step"], text, padding,
+                               t["centre_idx"], t["group_idx"])
+        action, target = out.action().cpu().numpy(), batch["target"].numpy()
+        position = np.linalg.norm(action[:, :3] - target[:, :3], axis=1)
+        goal = target[:, 3:7] / np.linalg.norm(target[:, 3:7], axis=1, keepdims=True)
+        angle = np.degrees(2 * np.arccos(np.clip(np.abs((action[:, 3:7] * goal).sum(1)), 0, 1)))
+        opened = (action[:, 7] >= 0.5) == (target[:, 7] >= 0.5)
+        for step, p, a, o in zip(batch["step"].tolist(), position, angle, opened, strict=True):
+            errors.setdefault(step, []).append((float(p), float(a), bool(o)))
+    rows = []
+    for step in sorted(errors):
+        p, a, o = (np.array(column) for column in zip(*errors[step], strict=True))
+        rows.append({"keystep": step, "samples": len(p), "position_median_cm": 100 * float(np.median(p)),
+                     "within_1cm": float(np.mean(p < 0.01)), "within_2cm": float(np.mean(p < 0.02)),
+                     "rotation_median_deg": float(np.median(a)), "openness_accuracy": float(np.mean(o))})
+    return {"task": task_id, "data": str(data), "demos": len(dataset.episodes), "checkpoint": str(policy.checkpoint),
+            "step": policy.step, "keysteps": rows}
+
+
+def format_errors(report: dict) -> str:
+    lines = [f"{report['task']}: {report['demos']} held-out demos, checkpoint step {report['step']}",
+             f"{'keystep':>7} {'samples':>7} {'pos cm':>7} {'<1 cm':>6} {'<2 cm':>6} {'rot deg':>7} {'open ok':>7}"]
+    for r in report["keysteps"]:
+        lines.append(f"{r['keystep']:>7} {r['samples']:>7} {r['position_median_cm']:>7.2f} {r['within_1cm']:>6.2f} "
+                     f"{r['within_2cm']:>6.2f} {r['rotation_median_deg']:>7.1f} {r['openness_accuracy']:>7.2f}")
+    return "\n".join(lines)
+
+
+def write_report(report: dict, out: Path) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{report['task']}.json"
+    tmp = out / f".{path.name}.tmp"
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(path)
+    return path
