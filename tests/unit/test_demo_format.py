@@ -115,6 +115,7 @@ def test_metadata_records_the_env_options_as_json():
     assert json.loads(meta["env_options"]) == OPTIONS and meta["task_version"] == 0
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the drop this test stages
 def test_an_interrupt_dropped_inside_a_callback_is_raised_again():
     import os
     import signal
