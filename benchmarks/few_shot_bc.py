@@ -29,7 +29,7 @@ TRAIN_REPORT = "train_report.json"
 
 
 def run_draw(args: argparse.Namespace, demo_seed: int) -> dict:
-    root = Path(args.out) / f"seed_{demo_seed}"
+    root = Path(args.out).resolve() / f"seed_{demo_seed}"  # one spelling of the paths saved in the run config
     run_dir, report_file = root / "run", root / TRAIN_REPORT
     config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
                          steps=args.steps, lr=args.lr, seed=args.train_seed, data=str(root / "demos"),
