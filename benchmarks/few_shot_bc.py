@@ -1,12 +1,15 @@
-"""Few-shot behaviour cloning over several demo draws: collect N demos from each demo seed, train the policy,
-evaluate it closed-loop, then print a table (one row per draw, then mean and std) and write JSON.
+"""Few-shot behaviour cloning over demo draws and training seeds: collect N demos from each demo seed, train
+the policy with each training seed, evaluate it closed-loop, then print a table (one row per run, then mean,
+std and the mean of each draw) and write JSON.
 
-    python benchmarks/few_shot_bc.py --task SugarReachTarget-v0 --demos 10 --demo-seeds 0 10000 20000
+    python benchmarks/few_shot_bc.py --task SugarReachTarget-v0 --demos 10 --demo-seeds 0 10000 20000 \
+        --train-seeds 0 1 2
 
-With 10 demos, which distractors the draw happens to contain matters as much as the recipe, so one draw is not
-a measurement. Every draw gets the same recipe and the same evaluation episodes. Each draw lives in
-``<out>/seed_<S>/`` (demos, run, eval); a re-run skips finished draws, resumes an unfinished training,
-re-evaluates when the episodes change and refuses a draw trained with another recipe.
+With 10 demos, which distractors the draw happens to show and how a training run happens to start both matter
+as much as the recipe, so one run is not a measurement. Every run gets the same recipe and the same evaluation
+episodes. Draw S keeps its demos in ``<out>/draw_<S>/demos`` and training seed T its run in
+``<out>/draw_<S>/train_<T>/`` (run, eval, train_report.json). A re-run skips finished runs, resumes an
+unfinished training, re-evaluates when the episodes change and refuses a run trained with another recipe.
 """
 
 from __future__ import annotations
@@ -22,23 +25,33 @@ from pathlib import Path
 import torch
 
 from sugar_policy.bc.collect import CollectConfig, collect, git_commit
+from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.bc.evaluate import evaluate_task, load_policy
 from sugar_policy.bc.train import CONFIG_FILE, TrainConfig, load_run_config, train
 
 TRAIN_REPORT = "train_report.json"
 
 
-def run_draw(args: argparse.Namespace, demo_seed: int) -> dict:
-    root = Path(args.out).resolve() / f"seed_{demo_seed}"  # one spelling of the paths saved in the run config
+def ensure_demos(args: argparse.Namespace, directory: Path, demo_seed: int) -> None:
+    if demo_path(directory, args.task).exists():
+        with DemoFile(demo_path(directory, args.task), task_id=args.task) as demo:
+            if len(demo.seeds) >= args.demos:
+                return  # no collection, so runs of one draw in parallel processes do not contend for its lock
+    collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=directory, seed=demo_seed))
+
+
+def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
+    draw = Path(args.out).resolve() / f"draw_{demo_seed}"  # one spelling of the paths saved in the run config
+    root = draw / f"train_{train_seed}"
     run_dir, report_file = root / "run", root / TRAIN_REPORT
     config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
-                         steps=args.steps, lr=args.lr, seed=args.train_seed, data=str(root / "demos"),
+                         steps=args.steps, lr=args.lr, seed=train_seed, data=str(draw / "demos"),
                          time_budget_s=60 * args.minutes)
     saved = load_run_config(run_dir)[0] if (run_dir / CONFIG_FILE).exists() else None
     if saved is not None and replace(saved, out=config.out, data=config.data) != config:
         raise SystemExit(f"{run_dir} was trained with another recipe; choose another --out")
     if not report_file.exists():
-        collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=root / "demos", seed=demo_seed))
+        ensure_demos(args, draw / "demos", demo_seed)
         start = time.perf_counter()
         train(config, resume=saved is not None)
         step = torch.load(run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)["step"]
@@ -53,7 +66,8 @@ def run_draw(args: argparse.Namespace, demo_seed: int) -> dict:
     else:
         result = evaluate_task(load_policy(run_dir, "cpu"), args.task, args.episodes, args.eval_seed, [0],
                                out=root / "eval", commit=git_commit())
-    return {"demo_seed": demo_seed, **json.loads(report_file.read_text()), "eval": result}
+    return {"demo_seed": demo_seed, "train_seed": train_seed, **json.loads(report_file.read_text()),
+            "success_rate": result["success_rate"], "ci95": result["ci95"]}
 
 
 def main() -> None:
@@ -62,39 +76,44 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=10)
     parser.add_argument("--demo-seeds", type=int, nargs="+", default=[0, 10000, 20000],
                         help="first episode seed of each demo draw")
+    parser.add_argument("--train-seeds", type=int, nargs="+", default=[0], help="training seeds of each draw")
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--steps", type=int, default=1500)
-    parser.add_argument("--minutes", type=float, default=15.0, help="training time cap per draw")
+    parser.add_argument("--minutes", type=float, default=15.0, help="training time cap per run")
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
-    parser.add_argument("--train-seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--eval-seed", type=int, default=200)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default="outputs/bench/few_shot_bc")
     args = parser.parse_args()
-    if len(set(args.demo_seeds)) != len(args.demo_seeds):
-        parser.error("--demo-seeds must be distinct")
+    for name in ("demo_seeds", "train_seeds"):
+        if len(set(getattr(args, name))) != len(getattr(args, name)):
+            parser.error(f"--{name.replace('_', '-')} must be distinct")
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = [run_draw(args, seed) for seed in args.demo_seeds]
-    rates = [100 * r["eval"]["success_rate"] for r in rows]
+    rows = [run_one(args, d, t) for d in args.demo_seeds for t in args.train_seeds]
+    rates = [100 * r["success_rate"] for r in rows]
     print(f"{args.task}, {args.demos} demos, {args.preset} preset, {args.episodes} episodes from seed "
           f"{args.eval_seed}")
-    print(f"{'demo seed':>9} {'steps':>6} {'minutes':>7} {'success':>8} {'95% CI':>15}")
+    print(f"{'demo seed':>9} {'train seed':>10} {'steps':>6} {'minutes':>7} {'success':>8} {'95% CI':>15}")
     for r, rate in zip(rows, rates, strict=True):
-        low, high = r["eval"]["ci95"]
-        print(f"{r['demo_seed']:>9} {r['train_steps']:>6} {r['train_minutes']:>7.1f} {rate:>7.1f}% "
-              f"[{100 * low:>5.1f}, {100 * high:>5.1f}]")
+        low, high = r["ci95"]
+        print(f"{r['demo_seed']:>9} {r['train_seed']:>10} {r['train_steps']:>6} {r['train_minutes']:>7.1f} "
+              f"{rate:>7.1f}% [{100 * low:>5.1f}, {100 * high:>5.1f}]")
     std = statistics.stdev(rates) if len(rates) > 1 else 0.0
-    print(f"{'mean':>9} {'':>6} {'':>7} {statistics.mean(rates):>7.1f}% (std {std:.1f} over draws)")
+    print(f"mean {statistics.mean(rates):.1f}% (std {std:.1f} over {len(rates)} runs, min {min(rates):.1f}%)")
+    draw_means = {d: statistics.mean(100 * r["success_rate"] for r in rows if r["demo_seed"] == d)
+                  for d in args.demo_seeds}
+    print("mean per draw: " + ", ".join(f"{d}: {m:.1f}%" for d, m in draw_means.items()))
     summary = {"task": args.task, "demos": args.demos, "preset": args.preset, "steps": args.steps, "lr": args.lr,
                "episodes": args.episodes, "eval_seed": args.eval_seed, "mean_success": statistics.mean(rates) / 100,
-               "std_success": std / 100, "machine": platform.node(), "threads": torch.get_num_threads(),
-               "draws": [{k: v for k, v in r.items() if k != "eval"} | {
-                   "success_rate": r["eval"]["success_rate"], "ci95": r["eval"]["ci95"]} for r in rows]}
+               "std_success": std / 100, "mean_success_per_draw": {str(d): m / 100 for d, m in draw_means.items()},
+               "machine": platform.node(), "threads": torch.get_num_threads(), "runs": rows}
     out = Path(args.out) / "summary.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=2))
+    tmp = out.parent / f".{out.name}.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    tmp.replace(out)
     print(f"wrote {out}")
 
 

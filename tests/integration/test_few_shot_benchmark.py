@@ -1,4 +1,5 @@
-"""benchmarks/few_shot_bc.py on a tiny budget: a row per demo draw, the summary JSON, finished draws skipped."""
+"""benchmarks/few_shot_bc.py on a tiny budget: a row per (draw, training seed), the summary JSON, finished runs
+skipped, another recipe refused."""
 
 import json
 import subprocess
@@ -11,25 +12,29 @@ pytestmark = pytest.mark.sim
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def run_benchmark(out: Path, *seeds: str, steps: int = 2, check: bool = True) -> subprocess.CompletedProcess:
+def run_benchmark(out: Path, seeds: list[str], train_seeds: list[str], steps: int = 2,
+                  check: bool = True) -> subprocess.CompletedProcess:
     command = [sys.executable, str(ROOT / "benchmarks" / "few_shot_bc.py"), "--demos", "2", "--steps", str(steps),
-               "--episodes", "2", "--out", str(out), "--demo-seeds", *seeds]
+               "--episodes", "2", "--out", str(out), "--demo-seeds", *seeds, "--train-seeds", *train_seeds]
     return subprocess.run(command, check=check, capture_output=True, text=True, cwd=ROOT)
 
 
-def test_draws_are_trained_evaluated_and_summarised(tmp_path):
-    table = run_benchmark(tmp_path, "0", "50").stdout
+def test_runs_are_trained_evaluated_and_summarised(tmp_path):
+    table = run_benchmark(tmp_path, ["0", "50"], ["0", "1"]).stdout
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert [d["demo_seed"] for d in summary["draws"]] == [0, 50] and summary["episodes"] == 2
-    assert all(d["train_steps"] == 2 for d in summary["draws"])
-    rates = [d["success_rate"] for d in summary["draws"]]
-    assert summary["mean_success"] == pytest.approx(sum(rates) / 2)
-    assert "mean" in table.splitlines()[-2]
-    with_seeds = json.loads((tmp_path / "seed_50" / "eval" / "SugarReachTarget-v0.json").read_text())["seeds"]
-    assert with_seeds == [200, 201]
-    first_report = (tmp_path / "seed_0" / "train_report.json").read_text()
-    run_benchmark(tmp_path, "0")  # finished: nothing retrained
-    assert (tmp_path / "seed_0" / "train_report.json").read_text() == first_report
-    assert json.loads((tmp_path / "summary.json").read_text())["draws"][0]["demo_seed"] == 0
-    other_recipe = run_benchmark(tmp_path, "0", steps=3, check=False)
+    assert [(r["demo_seed"], r["train_seed"]) for r in summary["runs"]] == [(0, 0), (0, 1), (50, 0), (50, 1)]
+    assert all(r["train_steps"] == 2 for r in summary["runs"]) and summary["episodes"] == 2
+    rates = [r["success_rate"] for r in summary["runs"]]
+    assert summary["mean_success"] == pytest.approx(sum(rates) / 4)
+    assert summary["mean_success_per_draw"]["50"] == pytest.approx((rates[2] + rates[3]) / 2)
+    assert "mean per draw" in table
+    assert json.loads((tmp_path / "draw_50" / "train_1" / "eval" / "SugarReachTarget-v0.json").read_text())[
+        "seeds"] == [200, 201]
+    configs = [json.loads((tmp_path / "draw_0" / f"train_{t}" / "run" / "config.json").read_text()) for t in (0, 1)]
+    assert [c["train"]["seed"] for c in configs] == [0, 1]
+    assert configs[0]["train"]["data"] == configs[1]["train"]["data"]  # one demo draw, two training seeds
+    first_report = (tmp_path / "draw_0" / "train_0" / "train_report.json").read_text()
+    run_benchmark(tmp_path, ["0"], ["0"])  # finished: nothing retrained
+    assert (tmp_path / "draw_0" / "train_0" / "train_report.json").read_text() == first_report
+    other_recipe = run_benchmark(tmp_path, ["0"], ["0"], steps=3, check=False)
     assert other_recipe.returncode != 0 and "another recipe" in other_recipe.stderr
