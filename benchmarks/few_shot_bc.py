@@ -46,6 +46,7 @@ def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
     run_dir, report_file = root / "run", root / TRAIN_REPORT
     config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
                          steps=args.steps, lr=args.lr, seed=train_seed, data=str(draw / "demos"),
+                         offset_penalty=args.offset_penalty,
                          time_budget_s=60 * args.minutes)
     saved = load_run_config(run_dir)[0] if (run_dir / CONFIG_FILE).exists() else None
     if saved is not None and replace(saved, out=config.out, data=config.data) != config:
@@ -81,6 +82,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--minutes", type=float, default=15.0, help="training time cap per run")
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
+    parser.add_argument("--offset-penalty", type=float, default=TrainConfig.offset_penalty)
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--eval-seed", type=int, default=200)
     parser.add_argument("--threads", type=int, default=None)
@@ -106,6 +108,7 @@ def main() -> None:
                   for d in args.demo_seeds}
     print("mean per draw: " + ", ".join(f"{d}: {m:.1f}%" for d, m in draw_means.items()))
     summary = {"task": args.task, "demos": args.demos, "preset": args.preset, "steps": args.steps, "lr": args.lr,
+               "offset_penalty": args.offset_penalty,
                "episodes": args.episodes, "eval_seed": args.eval_seed, "mean_success": statistics.mean(rates) / 100,
                "std_success": std / 100, "mean_success_per_draw": {str(d): m / 100 for d, m in draw_means.items()},
                "machine": platform.node(), "threads": torch.get_num_threads(), "runs": rows}

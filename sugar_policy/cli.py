@@ -72,7 +72,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                          lr=TrainConfig.lr if args.lr is None else args.lr, seed=args.seed, data=args.data,
                          variations=args.variations, init=args.init, num_workers=args.workers,
                          save_every=args.save_every, device=args.device, warmup_steps=args.warmup_steps,
-                         yaw_augmentation=args.yaw_augmentation,
+                         yaw_augmentation=args.yaw_augmentation, offset_penalty=args.offset_penalty,
                          time_budget_s=None if args.minutes is None else 60 * args.minutes,
                          text_backend=args.text_backend, text_checkpoint=args.text_checkpoint,
                          text_model_name=args.text_model_name, text_feature_dim=args.text_feature_dim)
@@ -156,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--warmup-steps", type=int, default=100)
     t.add_argument("--yaw-augmentation", type=float, default=0.0,
                    help="max angle (rad) of a random rigid turn of each training scene about the vertical")
+    t.add_argument("--offset-penalty", type=float, default=0.0,
+                   help="weight of a penalty on the squared position offset of the head (0 = SUGAR's loss)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--data", default=None, help="demo directory (default: collect into the cache)")
     t.add_argument("--variations", default="0", help="variations collected when --data is not given")

@@ -58,6 +58,9 @@ class TrainConfig:
     """Linear warm-up steps before the cosine decay."""
     grad_clip: float = 1.0
     """Gradient norm clip."""
+    offset_penalty: float = 0.0
+    """Weight of a penalty on the head's squared position offset (0 = SUGAR's loss); 0.01 kept a 10-demo run
+    from fitting its targets through the offset with the heatmap off the target."""
     yaw_augmentation: float = 0.0
     """Turn each training scene rigidly by a uniform angle in [-a, a] rad about the vertical (0 = off)."""
     seed: int = 0
@@ -97,6 +100,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not (self.lr > 0 and self.weight_decay >= 0 and self.grad_clip > 0 and self.warmup_steps >= 0):
             raise ValueError("lr and grad_clip must be > 0, weight_decay and warmup_steps >= 0")
+        if not self.offset_penalty >= 0:
+            raise ValueError(f"offset_penalty must be >= 0, got {self.offset_penalty}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -287,7 +292,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
             tensors = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
             output = trained(tensors["points"], tensors["prev_action"], tensors["centre"], tensors["radius"],
                              tensors["step"], text, padding, tensors["centre_idx"], tensors["group_idx"])
-            loss = policy_loss(output, tensors["target"])
+            loss = policy_loss(output, tensors["target"], config.offset_penalty)
             optimizer.zero_grad(set_to_none=True)
             loss.total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
@@ -355,7 +360,7 @@ def _set_rng_state(state: dict) -> None:
 class _Logger:
     """metrics.csv and TensorBoard scalars on rank 0."""
 
-    COLUMNS = ("step", "total", "position", "rotation", "openness", "grad_norm", "lr", "seconds")
+    COLUMNS = ("step", "total", "position", "rotation", "openness", "offset", "grad_norm", "lr", "seconds")
 
     def __init__(self, run_dir: Path, enabled: bool, resume: bool):
         self.enabled = enabled

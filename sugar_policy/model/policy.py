@@ -44,6 +44,8 @@ class PolicyOutput:
     """(B,) gripper-open logit."""
     heatmap: torch.Tensor
     """(B, G) attention of the [act] token over the group centres."""
+    offset: torch.Tensor | None = None
+    """(B, 3) the head's position offset from the heatmap-weighted centre, normalised cloud units."""
 
     def action(self) -> torch.Tensor:
         """(B, 8) keystep action: position, quaternion, openness in {0, 1}."""
@@ -110,7 +112,8 @@ class SugarPolicy(nn.Module):
         out = self.head(torch.cat([act, pooled], dim=1))  # B 8
         quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, 5:8]
         position = (anchor + offset) * radius[:, None] + centre
-        return PolicyOutput(position=position, quaternion=quaternion, open_logit=open_logit, heatmap=heatmap)
+        return PolicyOutput(position=position, quaternion=quaternion, open_logit=open_logit, heatmap=heatmap,
+                            offset=offset)
 
 
 @dataclass
@@ -119,19 +122,26 @@ class PolicyLoss:
     position: torch.Tensor
     rotation: torch.Tensor
     openness: torch.Tensor
+    offset: torch.Tensor
 
     def scalars(self) -> dict[str, float]:
-        return {name: float(getattr(self, name).detach()) for name in ("total", "position", "rotation", "openness")}
+        return {name: float(getattr(self, name).detach())
+                for name in ("total", "position", "rotation", "openness", "offset")}
 
 
-def policy_loss(output: PolicyOutput, target: torch.Tensor) -> PolicyLoss:
-    """SUGAR's loss against target keysteps (B, 8): position MSE (m) + sign-invariant quaternion MSE + BCE."""
+def policy_loss(output: PolicyOutput, target: torch.Tensor, offset_penalty: float = 0.0) -> PolicyLoss:
+    """SUGAR's loss against target keysteps (B, 8): position MSE (m) + sign-invariant quaternion MSE + BCE.
+
+    ``offset_penalty`` > 0 adds that weight times the mean squared offset (normalised units), not in SUGAR:
+    with a few demos the head can otherwise fit every target through the offset with the heatmap elsewhere.
+    """
     position = F.mse_loss(output.position, target[:, :3])
     goal = F.normalize(target[:, 3:7], dim=1)
     rotation = torch.minimum(((output.quaternion - goal) ** 2).sum(1), ((output.quaternion + goal) ** 2).sum(1))
     rotation = rotation.mean()
     openness = F.binary_cross_entropy_with_logits(output.open_logit, (target[:, 7] >= 0.5).float())
-    return PolicyLoss(position + rotation + openness, position, rotation, openness)
+    offset = (output.offset ** 2).sum(1).mean() if output.offset is not None else position.new_zeros(())
+    return PolicyLoss(position + rotation + openness + offset_penalty * offset, position, rotation, openness, offset)
 
 
 def count_parameters(module: nn.Module) -> int:

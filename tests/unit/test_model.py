@@ -154,6 +154,15 @@ def test_loss_is_sign_invariant_and_zero_at_the_target():
     assert torch.isclose(policy_loss(off, target).position, torch.tensor(0.01))
 
 
+def test_offset_penalty_adds_its_weight_times_the_mean_squared_offset():
+    target = torch.tensor([[0.1, 0.2, 0.3, 0.0, 1.0, 0.0, 0.0, 1.0]] * 2)
+    output = PolicyOutput(position=target[:, :3], quaternion=target[:, 3:7], open_logit=torch.tensor([20.0, 20.0]),
+                          heatmap=torch.ones(2, 1), offset=torch.tensor([[0.3, 0.0, 0.4], [0.0, 0.0, 0.0]]))
+    plain, penalised = policy_loss(output, target), policy_loss(output, target, offset_penalty=0.5)
+    assert torch.isclose(plain.offset, torch.tensor(0.125))  # (0.25 + 0) / 2
+    assert torch.isclose(penalised.total - plain.total, torch.tensor(0.0625))
+
+
 def test_quat_to_euler_matches_transforms3d():
     rng = np.random.default_rng(0)
     for _ in range(5):
