@@ -28,6 +28,7 @@ from sugar_policy.bc.collect import CollectConfig, collect, git_commit
 from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.bc.evaluate import evaluate_task, load_policy
 from sugar_policy.bc.train import CONFIG_FILE, TrainConfig, load_run_config, train
+from sugar_policy.files import write_json_atomic
 
 TRAIN_REPORT = "train_report.json"
 
@@ -56,15 +57,11 @@ def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
         start = time.perf_counter()
         train(config, resume=saved is not None)
         step = torch.load(run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)["step"]
-        report = {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step}
-        tmp = root / f".{TRAIN_REPORT}.tmp"
-        tmp.write_text(json.dumps(report))
-        tmp.replace(report_file)
+        write_json_atomic(report_file, {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step})
     eval_file = root / "eval" / f"{args.task}.json"
     wanted_seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
-    if eval_file.exists() and json.loads(eval_file.read_text())["seeds"] == wanted_seeds:
-        result = json.loads(eval_file.read_text())
-    else:
+    result = json.loads(eval_file.read_text()) if eval_file.exists() else None
+    if result is None or result["seeds"] != wanted_seeds:
         result = evaluate_task(load_policy(run_dir, "cpu"), args.task, args.episodes, args.eval_seed, [0],
                                out=root / "eval", commit=git_commit())
     return {"demo_seed": demo_seed, "train_seed": train_seed, **json.loads(report_file.read_text()),
@@ -112,12 +109,7 @@ def main() -> None:
                "episodes": args.episodes, "eval_seed": args.eval_seed, "mean_success": statistics.mean(rates) / 100,
                "std_success": std / 100, "mean_success_per_draw": {str(d): m / 100 for d, m in draw_means.items()},
                "machine": platform.node(), "threads": torch.get_num_threads(), "runs": rows}
-    out = Path(args.out) / "summary.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(out)
-    print(f"wrote {out}")
+    print(f"wrote {write_json_atomic(Path(args.out) / 'summary.json', summary)}")
 
 
 if __name__ == "__main__":

@@ -85,15 +85,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from sugar_policy.bc.collect import git_commit, parse_variations
-    from sugar_policy.bc.evaluate import evaluate_task, format_table, load_policy
-    from sugar_policy.bc.train import load_run_config
+def _policy_tasks_out(args: argparse.Namespace, default_out: str):
+    """The policy of --checkpoint, the tasks (default: those it was trained on) and the output directory
+    (default: RUN_DIR/<default_out>)."""
+    from sugar_policy.bc.evaluate import load_policy
 
     policy = load_policy(args.checkpoint, args.device)
-    run_dir = Path(args.checkpoint) if Path(args.checkpoint).is_dir() else Path(args.checkpoint).parent.parent
-    tasks = _task_list(args.tasks) if args.tasks else load_run_config(run_dir)[0].tasks
-    out = Path(args.out) if args.out else run_dir / "eval"
+    tasks = _task_list(args.tasks) if args.tasks else policy.train_config.tasks
+    return policy, tasks, Path(args.out) if args.out else policy.run_dir / default_out
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sugar_policy.bc.collect import git_commit, parse_variations
+    from sugar_policy.bc.evaluate import evaluate_task, format_table
+
+    policy, tasks, out = _policy_tasks_out(args, "eval")
     import sugar_envs
 
     reports = [evaluate_task(policy, task, args.episodes, args.seed,
@@ -105,14 +111,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_heldout(args: argparse.Namespace) -> int:
-    from sugar_policy.bc.evaluate import load_policy
     from sugar_policy.bc.heldout import format_errors, keystep_errors, write_report
-    from sugar_policy.bc.train import load_run_config
 
-    policy = load_policy(args.checkpoint, args.device)
-    run_dir = Path(args.checkpoint) if Path(args.checkpoint).is_dir() else Path(args.checkpoint).parent.parent
-    tasks = _task_list(args.tasks) if args.tasks else load_run_config(run_dir)[0].tasks
-    out = Path(args.out) if args.out else run_dir / "heldout"
+    policy, tasks, out = _policy_tasks_out(args, "heldout")
     for task in tasks:
         report = keystep_errors(policy, args.data, task)
         print(format_errors(report))

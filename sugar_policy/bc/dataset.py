@@ -164,6 +164,14 @@ class KeystepDataset(Dataset):
         }
 
 
+def forward_batch(model, batch: dict, text: torch.Tensor, padding: torch.Tensor, device: torch.device):
+    """Run the policy (or its DDP wrapper) on a collated batch; returns (output, target (B, 8)) on ``device``."""
+    t = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    output = model(t["points"], t["prev_action"], t["centre"], t["radius"], t["step"], text, padding,
+                   t["centre_idx"], t["group_idx"])
+    return output, t["target"]
+
+
 def collate_keysteps(samples: list[dict]) -> dict:
     """Batch samples: tensors stacked to (B, ...), strings as lists."""
     if not samples:

@@ -7,7 +7,6 @@ env retries each keystep like SUGAR's evaluator. Writes ``<out>/<task_id>.json``
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,8 @@ import numpy as np
 import torch
 
 from sugar_policy.bc.dataset import prepare_cloud
-from sugar_policy.bc.train import LAST_CHECKPOINT, load_run_config, resolve_device
+from sugar_policy.bc.train import LAST_CHECKPOINT, TrainConfig, load_run_config, resolve_device
+from sugar_policy.files import write_json_atomic
 from sugar_policy.model.config import ModelConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.text import build_text_encoder
@@ -41,6 +41,8 @@ class LoadedPolicy:
     checkpoint: Path
     step: int
     device: torch.device
+    run_dir: Path
+    train_config: TrainConfig
 
     @torch.no_grad()
     def act(self, obs: dict, rng: np.random.Generator) -> np.ndarray:
@@ -73,7 +75,7 @@ def load_policy(checkpoint: str | Path, device: str = "auto") -> LoadedPolicy:
     text = build_text_encoder(train_config.text_backend, train_config.text_checkpoint, train_config.text_model_name,
                               train_config.text_feature_dim)
     return LoadedPolicy(model.to(torch_device).eval(), model_config, text, env_options, ckpt, state["step"],
-                        torch_device)
+                        torch_device, run_dir, train_config)
 
 
 def evaluate_task(policy: LoadedPolicy, task_id: str, episodes: int, seed: int, variations: list[int],
@@ -110,10 +112,7 @@ def evaluate_task(policy: LoadedPolicy, task_id: str, episodes: int, seed: int, 
               "episodes": episodes, "seeds": [r["seed"] for r in results], "variations": variations,
               "results": results, "checkpoint": str(policy.checkpoint), "step": policy.step, "commit": commit}
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = out / f".{task_id}.json.tmp"
-        tmp.write_text(json.dumps(report, indent=2))
-        tmp.replace(out / f"{task_id}.json")
+        write_json_atomic(out / f"{task_id}.json", report)
     return report
 
 

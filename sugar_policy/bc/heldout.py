@@ -8,15 +8,15 @@ which keystep of a chained task limits it, without running episodes; it does not
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps
+from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps, forward_batch
 from sugar_policy.bc.evaluate import LoadedPolicy
+from sugar_policy.files import write_json_atomic
 
 
 def keystep_errors(policy: LoadedPolicy, data: str | Path, task_id: str, batch_size: int = 16) -> dict:
@@ -27,10 +27,8 @@ def keystep_errors(policy: LoadedPolicy, data: str | Path, task_id: str, batch_s
     errors: dict[int, list[tuple[float, float, bool]]] = {}
     for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collate_keysteps):
         text, padding = policy.text_encoder.encode(batch["instruction"], policy.device)
-        t = {k: v.to(policy.device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
         with torch.no_grad():
-            out = policy.model(t["points"], t["prev_action"], t["centre"], t["radius"], t["step"], text, padding,
-                               t["centre_idx"], t["group_idx"])
+            out, _ = forward_batch(policy.model, batch, text, padding, policy.device)
         action, target = out.action().cpu().numpy(), batch["target"].numpy()
         position = np.linalg.norm(action[:, :3] - target[:, :3], axis=1)
         goal = target[:, 3:7] / np.linalg.norm(target[:, 3:7], axis=1, keepdims=True)
@@ -58,9 +56,4 @@ def format_errors(report: dict) -> str:
 
 
 def write_report(report: dict, out: Path) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{report['task']}.json"
-    tmp = out / f".{path.name}.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    tmp.replace(path)
-    return path
+    return write_json_atomic(out / f"{report['task']}.json", report)

@@ -23,7 +23,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps
+from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps, forward_batch
+from sugar_policy.files import write_json_atomic
 from sugar_policy.model.config import PRESETS, ModelConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
 from sugar_policy.model.text import build_text_encoder
@@ -118,9 +119,7 @@ class TrainConfig:
 
 def save_run_config(run_dir: Path, train: TrainConfig, model: ModelConfig, env_options: dict) -> None:
     payload = {"train": asdict(train), "model": model.to_dict(), "env_options": env_options}
-    tmp = run_dir / f".{CONFIG_FILE}.tmp"
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(run_dir / CONFIG_FILE)
+    write_json_atomic(run_dir / CONFIG_FILE, payload)
 
 
 def load_run_config(run_dir: str | Path) -> tuple[TrainConfig, ModelConfig, dict]:
@@ -289,10 +288,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         dataset.set_epoch(epoch)
         for batch in loader:
             text, padding = text_encoder.encode(batch["instruction"], device)
-            tensors = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
-            output = trained(tensors["points"], tensors["prev_action"], tensors["centre"], tensors["radius"],
-                             tensors["step"], text, padding, tensors["centre_idx"], tensors["group_idx"])
-            loss = policy_loss(output, tensors["target"], config.offset_penalty)
+            output, target = forward_batch(trained, batch, text, padding, device)
+            loss = policy_loss(output, target, config.offset_penalty)
             optimizer.zero_grad(set_to_none=True)
             loss.total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
