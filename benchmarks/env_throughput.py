@@ -18,6 +18,7 @@ from pathlib import Path
 import gymnasium
 
 import sugar_envs
+from sugar_envs.rollout import run_expert
 
 MESHES = ("lowpoly", "full")
 PARTS = ("plan", "execute", "observe")
@@ -26,22 +27,14 @@ PARTS = ("plan", "execute", "observe")
 def measure(task_id: str, mesh: str, episodes: int) -> dict:
     env = gymnasium.make(task_id, robot_mesh=mesh)
     env.reset(seed=10_000)  # warm-up: shader compilation, planner caches
-    per_keystep = {part: [] for part in PARTS}
-    successes, start = 0, time.perf_counter()
-    for seed in range(episodes):
-        env.reset(seed=seed)
-        for action in env.unwrapped.expert_keysteps():
-            _, _, terminated, truncated, info = env.step(action)
-            for part in PARTS:
-                per_keystep[part].append(getattr(env.unwrapped.timing, part))
-            if terminated or truncated:
-                break
-        successes += bool(info["success"])
+    start = time.perf_counter()
+    rollouts = [run_expert(env, seed) for seed in range(episodes)]
     elapsed = time.perf_counter() - start
     env.close()
-    medians = {f"{part}_s": statistics.median(values) for part, values in per_keystep.items()}
-    return {"task": task_id, "mesh": mesh, "episodes": episodes, "success": successes,
-            "keysteps": len(per_keystep["plan"]), **medians,
+    timings = [timing for rollout in rollouts for timing in rollout.step_timings]
+    medians = {f"{part}_s": statistics.median(getattr(t, part) for t in timings) for part in PARTS}
+    return {"task": task_id, "mesh": mesh, "episodes": episodes, "success": sum(r.success for r in rollouts),
+            "keysteps": len(timings), **medians,
             "keystep_s": sum(medians.values()), "episodes_per_min": 60 * episodes / elapsed}
 
 

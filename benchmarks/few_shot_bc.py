@@ -26,9 +26,12 @@ import torch
 
 from sugar_policy.bc.collect import CollectConfig, collect, git_commit
 from sugar_policy.bc.demo_format import DemoFile, demo_path
-from sugar_policy.bc.evaluate import evaluate_task, load_policy
-from sugar_policy.bc.train import CONFIG_FILE, TrainConfig, load_run_config, train
+from sugar_policy.bc.evaluate import evaluate_task
+from sugar_policy.bc.train import TrainConfig, load_run_config, train
 from sugar_policy.files import write_json_atomic
+from sugar_policy.model.policy import SugarPolicy
+from sugar_policy.model.pretrained import RunLayout
+from sugar_policy.trainer import OptimConfig, TrainerConfig
 
 TRAIN_REPORT = "train_report.json"
 
@@ -38,7 +41,7 @@ def ensure_demos(args: argparse.Namespace, directory: Path, demo_seed: int) -> N
         with DemoFile(demo_path(directory, args.task), task_id=args.task) as demo:
             if len(demo.seeds) >= args.demos:
                 return  # no collection, so runs of one draw in parallel processes do not contend for its lock
-    collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=directory, seed=demo_seed))
+    collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=str(directory), seed=demo_seed))
 
 
 def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
@@ -46,23 +49,22 @@ def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
     root = draw / f"train_{train_seed}"
     run_dir, report_file = root / "run", root / TRAIN_REPORT
     config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
-                         steps=args.steps, lr=args.lr, seed=train_seed, data=str(draw / "demos"),
-                         offset_penalty=args.offset_penalty,
-                         time_budget_s=60 * args.minutes)
-    saved = load_run_config(run_dir)[0] if (run_dir / CONFIG_FILE).exists() else None
+                         data=str(draw / "demos"), offset_penalty=args.offset_penalty,
+                         trainer=TrainerConfig(steps=args.steps, seed=train_seed, minutes=args.minutes,
+                                               optim=OptimConfig(lr=args.lr)))
+    saved = load_run_config(run_dir)[0] if RunLayout(run_dir).config.exists() else None
     if saved is not None and replace(saved, out=config.out, data=config.data) != config:
         raise SystemExit(f"{run_dir} was trained with another recipe; choose another --out")
     if not report_file.exists():
         ensure_demos(args, draw / "demos", demo_seed)
         start = time.perf_counter()
-        train(config, resume=saved is not None)
-        step = torch.load(run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)["step"]
+        step = SugarPolicy.from_pretrained(train(config, resume=saved is not None)).step
         write_json_atomic(report_file, {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step})
     eval_file = root / "eval" / f"{args.task}.json"
     wanted_seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
     result = json.loads(eval_file.read_text()) if eval_file.exists() else None
     if result is None or result["seeds"] != wanted_seeds:
-        result = evaluate_task(load_policy(run_dir, "cpu"), args.task, args.episodes, args.eval_seed, [0],
+        result = evaluate_task(SugarPolicy.from_pretrained(run_dir, "cpu"), args.task, args.episodes, args.eval_seed, [0],
                                out=root / "eval", commit=git_commit())
     return {"demo_seed": demo_seed, "train_seed": train_seed, **json.loads(report_file.read_text()),
             "success_rate": result["success_rate"], "ci95": result["ci95"]}
@@ -78,7 +80,7 @@ def main() -> None:
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--minutes", type=float, default=15.0, help="training time cap per run")
-    parser.add_argument("--lr", type=float, default=TrainConfig.lr)
+    parser.add_argument("--lr", type=float, default=OptimConfig.lr)
     parser.add_argument("--offset-penalty", type=float, default=TrainConfig.offset_penalty)
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--eval-seed", type=int, default=200)

@@ -10,15 +10,14 @@ computes it in the data loader. Presets are measured round-robin in one process 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
-from pathlib import Path
-
 import numpy as np
 import torch
 
+from sugar_policy.files import write_json_atomic
+from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS
 from sugar_policy.model.grouping import fpsample, group_cloud
 from sugar_policy.model.policy import SugarPolicy, count_parameters, policy_loss
@@ -26,21 +25,31 @@ from sugar_policy.model.policy import SugarPolicy, count_parameters, policy_loss
 TEXT_TOKENS = 12
 
 
-def synthetic_batch(config, batch: int, seed: int) -> dict:
+class RandomTextEncoder:
+    """Stands in for the frozen text encoder: its cost is cached away in training (one encoding per string)."""
+
+    def __init__(self, dim: int):
+        self.feature_dim = dim
+
+    def encode(self, texts: list[str], device) -> tuple[torch.Tensor, torch.Tensor]:
+        return (torch.randn(len(texts), TEXT_TOKENS, self.feature_dim, device=device),
+                torch.zeros(len(texts), TEXT_TOKENS, dtype=torch.bool, device=device))
+
+
+def synthetic_batch(config, batch: int, seed: int) -> tuple[PolicyBatch, float]:
+    """A batch of random clouds and the grouping's seconds per sample."""
     rng = np.random.default_rng(seed)
     xyz = rng.uniform(-1, 1, (batch, config.num_points, 3)).astype(np.float32)
     start = time.perf_counter()
     groups = [group_cloud(x, config.num_groups, config.group_size) for x in xyz]
     grouping_s = (time.perf_counter() - start) / batch
-    return {
-        "points": torch.from_numpy(np.concatenate([xyz, rng.uniform(-1, 1, xyz.shape).astype(np.float32)], -1)),
-        "prev_action": torch.randn(batch, 8), "centre": torch.zeros(batch, 3), "radius": torch.ones(batch),
-        "step": torch.zeros(batch, dtype=torch.long), "text": torch.randn(batch, TEXT_TOKENS, config.text_dim),
-        "text_padding": torch.zeros(batch, TEXT_TOKENS, dtype=torch.bool),
-        "centre_idx": torch.from_numpy(np.stack([g[0] for g in groups])),
-        "group_idx": torch.from_numpy(np.stack([g[1] for g in groups])),
-        "target": torch.randn(batch, 8), "grouping_s": grouping_s,
-    }
+    return PolicyBatch(
+        points=torch.from_numpy(np.concatenate([xyz, rng.uniform(-1, 1, xyz.shape).astype(np.float32)], -1)),
+        prev_action=torch.randn(batch, 8), centre=torch.zeros(batch, 3), radius=torch.ones(batch),
+        step=torch.zeros(batch, dtype=torch.long), instruction=["reach the red target"] * batch,
+        centre_idx=torch.from_numpy(np.stack([g[0] for g in groups])),
+        group_idx=torch.from_numpy(np.stack([g[1] for g in groups])),
+        target=torch.randn(batch, 8)), grouping_s
 
 
 def main() -> None:
@@ -58,18 +67,17 @@ def main() -> None:
     for name in args.presets:
         config = PRESETS[name]
         model = SugarPolicy(config)
+        model.attach_text_encoder(RandomTextEncoder(config.text_dim))
         optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=True)
         setups[name] = (config, model, optimizer, synthetic_batch(config, args.batch_size, 0),
                         synthetic_batch(config, 1, 1))
     train_s = {name: [] for name in setups}
     infer_s = {name: [] for name in setups}
     for round_ in range(args.rounds + 1):  # round 0 warms up
-        for name, (_, model, optimizer, batch, single) in setups.items():
-            keys = ("points", "prev_action", "centre", "radius", "step", "text", "text_padding", "centre_idx",
-                    "group_idx")
+        for name, (_, model, optimizer, (batch, _), (single, single_grouping_s)) in setups.items():
             model.train()
             start = time.perf_counter()
-            loss = policy_loss(model(*(batch[k] for k in keys)), batch["target"])
+            loss = policy_loss(model(batch), batch.target)
             optimizer.zero_grad()
             loss.total.backward()
             optimizer.step()
@@ -77,29 +85,26 @@ def main() -> None:
             model.eval()
             with torch.no_grad():
                 start = time.perf_counter()
-                model(*(single[k] for k in keys))
-                inference = time.perf_counter() - start + single["grouping_s"]
+                model(single)
+                inference = time.perf_counter() - start + single_grouping_s
             if round_:
                 train_s[name].append(took)
                 infer_s[name].append(inference)
     rows = []
-    for name, (_, model, _, batch, _) in setups.items():
+    for name, (_, model, _, (_, grouping_s), _) in setups.items():
         step = statistics.median(train_s[name])
         rows.append({"preset": name, "parameters": count_parameters(model), "batch_size": args.batch_size,
                      "train_step_s": step, "iterations_per_s": 1 / step, "samples_per_s": args.batch_size / step,
-                     "grouping_ms_per_sample": 1000 * batch["grouping_s"],
+                     "grouping_ms_per_sample": 1000 * grouping_s,
                      "inference_ms_per_keystep": 1000 * statistics.median(infer_s[name])})
     print(f"{'preset':<7} {'params':>8} {'step s':>7} {'it/s':>6} {'samples/s':>9} {'group ms':>8} {'infer ms':>8}")
     for r in rows:
         print(f"{r['preset']:<7} {r['parameters'] / 1e6:>7.2f}M {r['train_step_s']:>7.3f} "
               f"{r['iterations_per_s']:>6.2f} {r['samples_per_s']:>9.1f} {r['grouping_ms_per_sample']:>8.1f} "
               f"{r['inference_ms_per_keystep']:>8.1f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"machine": platform.node(), "threads": torch.get_num_threads(), "fpsample": fpsample is not None,
             "torch": torch.__version__, "note": "medians; inference includes the sample's grouping"}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {write_json_atomic(args.out, {'meta': meta, 'rows': rows})}")
 
 
 if __name__ == "__main__":

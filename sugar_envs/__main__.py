@@ -12,7 +12,6 @@ import json
 import platform
 import statistics
 import sys
-import time
 from importlib import metadata
 from pathlib import Path
 
@@ -24,23 +23,6 @@ def _version(name: str) -> str:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
         return "not installed"
-
-
-def run_expert_episode(env, seed: int, variation: int = 0) -> dict:
-    """One scripted-expert episode; returns success, keysteps and per-part seconds."""
-    env.reset(seed=seed, options={"variation": variation})
-    parts = {"plan": 0.0, "execute": 0.0, "observe": env.unwrapped.timing.observe}
-    start = time.perf_counter()
-    keysteps = 0
-    for action in env.unwrapped.expert_keysteps():
-        obs, _, terminated, truncated, info = env.step(action)
-        keysteps += 1
-        for part in parts:
-            parts[part] += getattr(env.unwrapped.timing, part)
-        if terminated or truncated:
-            break
-    return {"success": bool(info["success"]), "keysteps": keysteps, "seconds": time.perf_counter() - start,
-            **parts}
 
 
 def doctor(args: argparse.Namespace) -> int:
@@ -74,6 +56,7 @@ def demo(args: argparse.Namespace) -> int:
     import gymnasium
 
     import sugar_envs
+    from sugar_envs.rollout import run_expert
     from sugar_envs.visualize import save_task_overview
 
     out = Path(args.out)
@@ -82,14 +65,13 @@ def demo(args: argparse.Namespace) -> int:
         env = gymnasium.make(task_id, render_mode="rgb_array", robot_mesh=args.robot_mesh)
         obs, _ = env.reset(seed=0)
         rows.append({"title": task_id, "images": env.render(), "pointcloud": obs["pointcloud"]})
-        episodes = [run_expert_episode(env, seed) for seed in range(args.episodes)]
+        episodes = [run_expert(env, seed) for seed in range(args.episodes)]
         env.close()
-        successes = sum(e["success"] for e in episodes)
-        keysteps = sum(e["keysteps"] for e in episodes)
+        observations = sum(len(e.observations) for e in episodes)
         table.append({
-            "task": task_id, "success": successes, "episodes": len(episodes),
-            "seconds_per_episode": statistics.median(e["seconds"] for e in episodes),
-            "ms_per_observation": 1000 * sum(e["observe"] for e in episodes) / (keysteps + len(episodes)),
+            "task": task_id, "success": sum(e.success for e in episodes), "episodes": len(episodes),
+            "seconds_per_episode": statistics.median(e.seconds for e in episodes),
+            "ms_per_observation": 1000 * sum(e.observe_s for e in episodes) / observations,
         })
     print(f"\n{'task':<24} {'expert success':>14} {'s/episode':>10} {'ms/observation':>15}")
     for row in table:

@@ -9,28 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from sugar_envs.geometry import heading, rotation_2d
+
 OPEN_FINGER_REACH = 0.05
 """Half span (m) of the open Panda fingertips along the tool's y axis (8 cm opening plus the fingers)."""
-
-
-def wrap_half_turn(angle: float) -> float:
-    """Angle folded into [-pi/2, pi/2): a parallel gripper is the same after a half turn."""
-    return (angle + np.pi / 2) % np.pi - np.pi / 2
-
-
-def wrap_quarter_turn(angle: float) -> float:
-    """Angle folded into [-pi/4, pi/4): for the closed fingers, whose outline is about square."""
-    return (angle + np.pi / 4) % (np.pi / 2) - np.pi / 4
-
-
-def tool_yaw(quat) -> float:
-    """Yaw (rad) of a top-down tool orientation (w x y z): the angle of its x axis in the world xy plane."""
-    w, x, y, z = quat
-    return float(np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
-
-
-def rotation_2d(angle: float) -> np.ndarray:
-    return np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
 
 
 def screw_path(start: np.ndarray, start_yaw: float, goal: np.ndarray, goal_yaw: float,
@@ -56,7 +38,7 @@ def open_fingers_clear(start: np.ndarray, start_yaw: float, goal: np.ndarray, go
     fractions = np.linspace(0.0, 1.0, samples)
     path = screw_path(start, start_yaw, goal, goal_yaw, fractions)
     finger_angle = start_yaw + fractions * (goal_yaw - start_yaw) + np.pi / 2
-    finger_axis = np.stack([np.cos(finger_angle), np.sin(finger_angle)], axis=1)
+    finger_axis = heading(finger_angle)
     offset = np.asarray(obstacle_xy)[:2] - path[:, :2]
     along = np.clip(np.sum(offset * finger_axis, axis=1), -OPEN_FINGER_REACH, OPEN_FINGER_REACH)
     gap = np.linalg.norm(offset - along[:, None] * finger_axis, axis=1)

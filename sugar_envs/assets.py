@@ -6,10 +6,9 @@ slide into them. Every builder takes positions in the object's own frame; the ta
 
 from __future__ import annotations
 
-import numpy as np
 import sapien
-from transforms3d.euler import euler2quat
 
+from sugar_envs.geometry import yaw_quat
 from sugar_envs.shapes import CYLINDER_UPRIGHT
 
 GRIP_FRICTION = 1.0
@@ -51,13 +50,4 @@ def add_vertical_cylinder(builder, radius: float, half_height: float, position, 
 
 def yaw_pose(position, yaw: float) -> sapien.Pose:
     """Pose at ``position`` rotated by ``yaw`` (rad) about the world z axis."""
-    return sapien.Pose(p=list(map(float, position)), q=list(euler2quat(0, 0, float(yaw))))
-
-
-def rotate_z(vector, yaw: float) -> np.ndarray:
-    """``vector`` (x, y[, z]) rotated by ``yaw`` about the z axis; z is kept."""
-    vector = np.asarray(vector, float)
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = vector.copy()
-    out[0], out[1] = c * vector[0] - s * vector[1], s * vector[0] + c * vector[1]
-    return out
+    return sapien.Pose(p=list(map(float, position)), q=list(yaw_quat(float(yaw))))

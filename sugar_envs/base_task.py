@@ -1,9 +1,11 @@
 """The ManiSkill side shared by every task: table scene, Panda, cameras, and helpers tasks reuse.
 
-A task subclasses ``SugarTaskEnv`` and implements ``_load_scene`` (calling ``super()._load_scene`` first),
-``_initialize_episode`` (idem), ``evaluate`` (a dict with ``success``) and ``expert_keysteps`` (the keystep
-actions of a successful episode, computed from privileged state right after reset).
-Variations arrive as ``options["variation"]`` at reset.
+``SugarTaskEnv`` owns ManiSkill's scene and episode hooks. Once ManiSkill has loaded the robot, it builds the
+table, then calls the task's ``build_objects``. At each reset it checks the variation (``options["variation"]``),
+puts the table and the robot at rest, then calls the task's ``place_objects``, which draws the episode's
+randomisation from ``self.rng``. A task implements those two, ``evaluate`` (a dict with ``success``) and
+``expert_keysteps`` (the keystep actions of a successful episode, computed from privileged state right after
+reset); its instructions come from its ``TaskSpec``, filled with the words of the current variation.
 """
 
 from __future__ import annotations
@@ -13,42 +15,10 @@ import sapien
 import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
-from transforms3d.quaternions import qmult
 
 from sugar_envs.cameras import shoulder_camera_configs
-from sugar_envs.colors import COLOURS
+from sugar_envs.registry import TaskSpec
 from sugar_envs.robot import BASE_POSE, REST_QPOS, ROBOT_UIDS
-
-DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
-"""Tool pointing straight down (w x y z), fingers closing along world y (the rest pose is a quarter turn from it:
-``top_down_quat(pi / 2)``)."""
-
-
-def top_down_quat(yaw: float) -> np.ndarray:
-    """Tool pointing down, rotated by ``yaw`` (rad) about the world z axis, as w x y z."""
-    half = yaw / 2.0
-    yaw_q = np.array([np.cos(half), 0.0, 0.0, np.sin(half)])
-    return qmult(yaw_q, DOWN_QUAT)
-
-
-def keystep(position, quaternion, gripper_open: bool) -> np.ndarray:
-    """One keystep action: position (3), quaternion w x y z (4), openness (1)."""
-    return np.concatenate([np.asarray(position, float), np.asarray(quaternion, float),
-                           [1.0 if gripper_open else 0.0]]).astype(np.float32)
-
-
-def sample_separated(rng: np.random.RandomState, count: int, low, high, min_distance: float,
-                     max_tries: int = 1000) -> np.ndarray:
-    """``count`` points uniform in the box [low, high], pairwise at least ``min_distance`` apart."""
-    low, high = np.asarray(low, float), np.asarray(high, float)
-    points: list[np.ndarray] = []
-    for _ in range(max_tries):
-        candidate = rng.uniform(low, high)
-        if all(np.linalg.norm(candidate - p) >= min_distance for p in points):
-            points.append(candidate)
-            if len(points) == count:
-                return np.stack(points)
-    raise RuntimeError(f"could not place {count} points {min_distance} m apart in {low}..{high}")
 
 
 def set_actor_colour(actor, rgb) -> None:
@@ -61,10 +31,11 @@ def set_actor_colour(actor, rgb) -> None:
                 part.material.set_base_color(rgba)
 
 
-def other_colour_indices(rng: np.random.RandomState, exclude: int, count: int, pool: int = len(COLOURS)):
-    """``count`` distinct colour indices from ``range(pool)``, none equal to ``exclude``."""
-    choices = [i for i in range(pool) if i != exclude]
-    return [int(i) for i in rng.choice(choices, size=count, replace=False)]
+def to_yaw_frame(offset: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """(B, 3) world-frame offsets expressed in a frame turned by ``yaw`` (rad) about the z axis."""
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    return torch.stack([cos * offset[:, 0] + sin * offset[:, 1], -sin * offset[:, 0] + cos * offset[:, 1],
+                        offset[:, 2]], dim=1)
 
 
 class SugarTaskEnv(BaseEnv):
@@ -72,7 +43,7 @@ class SugarTaskEnv(BaseEnv):
 
     SUPPORTED_ROBOTS = list(ROBOT_UIDS.values())
     SUPPORTED_REWARD_MODES = ("sparse", "none")
-    spec = None  # set by sugar_envs.registry.register_task
+    task_spec: TaskSpec | None = None  # set by register_task (not ``spec``: gymnasium.make sets that one)
 
     def __init__(self, *args, robot_uids: str = ROBOT_UIDS["lowpoly"], image_size: int = 128,
                  shader_pack: str = "minimal", **kwargs):
@@ -91,16 +62,26 @@ class SugarTaskEnv(BaseEnv):
     def _load_scene(self, options: dict):
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=0.0)
         self.table_scene.build()
+        self.build_objects()
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        spec = self.task_spec
         variation = int(options.get("variation", 0))
-        if not 0 <= variation < self.spec.num_variations:
-            raise ValueError(f"{self.spec.id}: variation must be in [0, {self.spec.num_variations}), "
-                             f"got {variation}")
+        if not 0 <= variation < spec.num_variations:
+            raise ValueError(f"{spec.id}: variation must be in [0, {spec.num_variations}), got {variation}")
         self.variation = variation
         self.table_scene.initialize(env_idx)
         self.agent.reset(REST_QPOS[None])
         self.agent.robot.set_pose(BASE_POSE)
+        self.place_objects()
+
+    def build_objects(self) -> None:
+        """Build the task's actors and articulations into ``self.scene`` (once, after the table and robot)."""
+        raise NotImplementedError
+
+    def place_objects(self) -> None:
+        """Pose (and colour) the task's objects for a new episode, drawing from ``self.rng`` (single scene)."""
+        raise NotImplementedError
 
     @property
     def rng(self) -> np.random.RandomState:
@@ -115,8 +96,7 @@ class SugarTaskEnv(BaseEnv):
 
     def instructions(self) -> list[str]:
         """Every paraphrase of the instruction for the current variation (the first is the evaluation one)."""
-        colour = COLOURS[self.variation].name
-        return [template.format(c=colour) for template in self.spec.instruction_templates]
+        return self.task_spec.instructions(self.variation)
 
     def expert_keysteps(self) -> list[np.ndarray]:
         raise NotImplementedError

@@ -18,9 +18,11 @@ import sapien
 import torch
 from gymnasium import spaces
 
+from sugar_envs.actions import parse_action
 from sugar_envs.cameras import CAMERA_UIDS
 from sugar_envs.fusion import FusedCloud, fuse_points
-from sugar_envs.observation import MAX_KEYSTEPS, ObservationConfig, observation_space
+from sugar_envs.observation import MAX_KEYSTEPS, observation_space
+from sugar_envs.options import EnvOptions
 from sugar_envs.planning import ArmPlanner
 from sugar_envs.registry import get_task
 from sugar_envs.robot import ROBOT_UIDS
@@ -31,7 +33,6 @@ GRIPPER_STEPS = 8
 """Control steps (20 Hz) given to the gripper to open or close."""
 SETTLE_STEPS = 10
 """Extra control steps holding the last waypoint until the arm is still."""
-QUAT_NORM_EPS = 1e-6
 
 
 @dataclass
@@ -43,66 +44,43 @@ class StepTiming:
     observe: float = 0.0
 
 
-def parse_action(action) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Validate a keystep action and return (position, unit quaternion w x y z, open)."""
-    array = np.asarray(action, dtype=np.float64)
-    if array.shape != (8,):
-        raise ValueError(f"action must have shape (8,) = position (3), quaternion (4), openness (1); "
-                         f"got shape {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"action contains NaN or inf: {array.tolist()}")
-    quat = array[3:7]
-    norm = np.linalg.norm(quat)
-    if norm < QUAT_NORM_EPS:
-        raise ValueError(f"action quaternion {quat.tolist()} has (near) zero norm")
-    return array[:3], quat / norm, bool(array[7] >= 0.5)
-
-
 class KeystepEnv(gymnasium.Env):
     """Keystep env of one registered task; make it with ``gymnasium.make(task_id, **options)``."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
-    def __init__(self, task: str, variation: int | None = 0, observation: ObservationConfig | dict | None = None,
-                 robot_mesh: str = "lowpoly", max_retries: int = 10, retry_tolerance: float = 0.05,
-                 render_mode: str | None = None, sim_backend: str = "cpu", render_backend: str | None = None):
+    def __init__(self, task: str, options: EnvOptions | dict | None = None, render_mode: str | None = None,
+                 **fields):
         """
         Args:
             task: registered task id.
-            variation: variation used when ``reset`` gets none in ``options``; None draws one per episode.
-            observation: ``ObservationConfig`` or a dict of its fields.
-            robot_mesh: ``lowpoly`` (decimated Panda visual mesh, fast on CPU) or ``full``.
-            max_retries: planning/execution attempts per keystep until within ``retry_tolerance``.
-            retry_tolerance: tool position error (m) that counts as reached.
+            options: an ``EnvOptions`` (or a dict of its fields); without it, its fields may be given as keywords
+                (``variation=3, observation=dict(num_points=2048)``). Unknown keywords are errors.
             render_mode: None or ``rgb_array`` (the three camera images side by side).
-            sim_backend, render_backend: ManiSkill backends; render defaults to GPU where an NVIDIA one exists.
         """
+        if options is not None and fields:
+            raise ValueError(f"give either options= or its fields as keywords, not both (got {sorted(fields)})")
+        options = EnvOptions.from_dict(options if options is not None else fields)
         self.spec_task = get_task(task)
-        if isinstance(observation, dict):
-            observation = ObservationConfig.from_dict(observation)
-        self.config = observation or ObservationConfig()
-        if robot_mesh not in ROBOT_UIDS:
-            raise ValueError(f"robot_mesh must be one of {sorted(ROBOT_UIDS)}, got {robot_mesh!r}")
-        if variation is not None:
-            self._check_variation(variation)
-        if max_retries < 1 or retry_tolerance <= 0:
-            raise ValueError(f"max_retries must be >= 1 and retry_tolerance > 0, got {max_retries}, "
-                             f"{retry_tolerance}")
+        self.options = options
+        self.config = options.observation
+        if options.variation is not None:
+            self._check_variation(options.variation)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.default_variation = variation
-        self.max_retries = max_retries
-        self.retry_tolerance = retry_tolerance
+        self.default_variation = options.variation
+        self.max_retries = options.max_retries
+        self.retry_tolerance = options.retry_tolerance
         self.render_mode = render_mode
         self.keep_table = self.spec_task.keep_table if self.config.keep_table is None else self.config.keep_table
         self.task = self.spec_task.env_cls(
             obs_mode="none", reward_mode="none", control_mode="pd_joint_pos",
-            robot_uids=ROBOT_UIDS[robot_mesh], image_size=self.config.image_size,
+            robot_uids=ROBOT_UIDS[options.robot_mesh], image_size=self.config.image_size,
             shader_pack=self.config.shader_pack,
             sensor_configs=dict(width=self.config.image_size, height=self.config.image_size,
                                 shader_pack=self.config.shader_pack),
-            sim_backend=sim_backend,
-            render_backend=render_backend or ("gpu" if has_nvidia_device() else "cpu"),
+            sim_backend=options.sim_backend,
+            render_backend=options.render_backend or ("gpu" if has_nvidia_device() else "cpu"),
         )
         robot = self.task.agent.robot
         self.planner = ArmPlanner(
@@ -193,9 +171,6 @@ class KeystepEnv(gymnasium.Env):
     def expert_keysteps(self) -> list[np.ndarray]:
         """The scripted expert's keystep actions for the current episode (call right after ``reset``)."""
         return self.spec_task.expert(self.task)
-
-    def instructions(self) -> list[str]:
-        return self.task.instructions()
 
     def _check_variation(self, variation) -> None:
         if not (isinstance(variation, (int, np.integer)) and 0 <= variation < self.spec_task.num_variations):

@@ -24,7 +24,7 @@ The network's normalisation ((xyz - c) / r, rgb * 2 - 1) belongs to the policy, 
 from __future__ import annotations
 
 import string
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 from gymnasium import spaces
@@ -71,6 +71,12 @@ class ObservationConfig:
         if self.shader_pack not in ("minimal", "default"):
             raise ValueError(f"shader_pack must be 'minimal' or 'default', got {self.shader_pack!r}")
 
+    def to_dict(self) -> dict:
+        """Plain JSON types (lists for the workspace corners)."""
+        values = asdict(self)
+        values["workspace_low"], values["workspace_high"] = list(self.workspace_low), list(self.workspace_high)
+        return values
+
     @classmethod
     def from_dict(cls, values: dict) -> ObservationConfig:
         """Build from a plain dict; unknown keys are errors."""
@@ -78,6 +84,10 @@ class ObservationConfig:
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown observation option(s) {unknown}; known: {sorted(known)}")
+        values = dict(values)
+        for corner in ("workspace_low", "workspace_high"):
+            if corner in values:
+                values[corner] = tuple(float(v) for v in values[corner])
         return cls(**values)
 
 

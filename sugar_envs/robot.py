@@ -7,7 +7,6 @@ white/black/accent colours survive); collision meshes stay the shipped ones, so 
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import tempfile
@@ -20,7 +19,9 @@ from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 from mani_skill.sensors.camera import CameraConfig
 
+from sugar_envs.cache import cache_dir
 from sugar_envs.cameras import WRIST_CAMERA_UID
+from sugar_envs.geometry import ROBOT_BASE_POSITION
 
 PANDA_DIR = Path(PACKAGE_ASSET_DIR) / "robots" / "panda"
 FULL_URDF = PANDA_DIR / "panda_v3.urdf"
@@ -32,13 +33,8 @@ LOWPOLY_MAX_FACES = 800
 """No part keeps more (the wrist camera's D415 model alone has 425k triangles)."""
 REST_QPOS = np.array([0.0, np.pi / 8, 0.0, -np.pi * 5 / 8, 0.0, np.pi * 3 / 4, -np.pi / 4, 0.04, 0.04])
 """Arm rest configuration (ManiSkill's wrist-camera Panda rest pose), gripper open."""
-BASE_POSE = sapien.Pose([-0.615, 0.0, 0.0])
+BASE_POSE = sapien.Pose(ROBOT_BASE_POSITION)
 """Robot base on ManiSkill's table scene: behind the workspace, table top at z = 0."""
-
-
-def cache_dir() -> Path:
-    """Where generated assets live: ``$SUGAR_CACHE`` or ``~/.cache/sugar_envs``."""
-    return Path(os.environ.get("SUGAR_CACHE", Path.home() / ".cache" / "sugar_envs"))
 
 
 def decimate_glb(source: Path, target: Path, fraction: float = LOWPOLY_FACE_FRACTION) -> int:

@@ -13,7 +13,8 @@ import numpy as np
 import sapien
 from transforms3d.euler import euler2quat
 
-from sugar_envs.robot import cache_dir
+from sugar_envs.cache import cache_dir
+from sugar_envs.geometry import heading, yaw_quat
 
 CYLINDER_UPRIGHT = euler2quat(0, -np.pi / 2, 0)
 """Rotation turning SAPIEN's cylinder / capsule / joint axis (local x) into the world z axis."""
@@ -33,8 +34,7 @@ def add_tube(builder, inner_radius: float, outer_radius: float, height: float, *
     radius = (inner_radius + outer_radius) / 2
     for index in range(segments):
         angle = 2 * np.pi * index / segments
-        pose = sapien.Pose(p=[radius * np.cos(angle), radius * np.sin(angle), bottom + height / 2],
-                           q=euler2quat(0, 0, angle))
+        pose = sapien.Pose(p=[*(radius * heading(angle)), bottom + height / 2], q=yaw_quat(angle))
         builder.add_box_collision(pose, half, material=physical_material, density=density)
         if material is not None:
             builder.add_box_visual(pose, half, material=material)

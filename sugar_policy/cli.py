@@ -1,39 +1,92 @@
 """``sugar-bc``: behaviour cloning on the Sugar tasks.
 
-collect   record scripted-expert demonstrations into DIR/<task_id>.h5 (resumable, safe to interrupt)
+collect   record scripted-expert demos into DIR/<task_id>.h5 (resumable, safe to interrupt)
 inspect   summarise a demo directory; --render draws an episode's clouds with the next keystep poses
 train     behaviour-clone the SUGAR policy on the demos of one or more tasks (torchrun for several processes)
 eval      run a trained policy on new scenes of each task and report success with 95% intervals
 heldout   teacher-forced keystep errors of a trained policy on held-out demos (no simulator)
+convert   turn a checkpoint of the earlier layout (checkpoints/last.pt) into a saved policy
+
+Every option comes from a config dataclass (tyro builds the parser from the types, defaults and field
+docstrings, so each default is written once, in the config).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from sugar_policy.bc.collect import CollectConfig
+from sugar_policy.bc.evaluate import EvalConfig
+from sugar_policy.bc.heldout import HeldoutConfig
+from sugar_policy.bc.train import TrainConfig
+
+LEGACY_FLAGS = {
+    "train": {"--text-backend": "--text.backend", "--text-checkpoint": "--text.checkpoint",
+              "--text-model-name": "--text.model-name", "--text-feature-dim": "--text.feature-dim",
+              "--workers": "--num-workers"},
+}
+"""Spellings of earlier releases, per command, still accepted."""
 
 
-def _task_list(names: list[str]) -> tuple[str, ...]:
+@dataclass(frozen=True)
+class TrainCommand:
+    """Behaviour-clone the SUGAR policy."""
+
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")]
+    resume: bool = False
+    """Continue the run in --out from its latest checkpoint (only --steps and --minutes may change)."""
+    threads: int | None = None
+    """Torch CPU threads (default: torch's choice)."""
+
+
+@dataclass(frozen=True)
+class InspectCommand:
+    """Summarise a demo directory."""
+
+    dir: tyro.conf.Positional[str]
+    """Demo directory."""
+    render: bool = False
+    """Also draw one episode's clouds and next keystep poses."""
+    picture: str | None = None
+    """Path of that picture (default DIR/<task>_seed<seed>.png)."""
+    task: str | None = None
+    """Task of the drawn episode (default: the first file)."""
+    seed: int | None = None
+    """Seed of the drawn episode (default: the first)."""
+
+
+@dataclass(frozen=True)
+class ConvertCommand:
+    """Turn a checkpoint of the earlier layout into a saved policy."""
+
+    source: tyro.conf.Positional[str]
+    """Run directory (its checkpoints/last.pt) or a .pt checkpoint file of the earlier layout."""
+    out: str
+    """Directory of the saved policy (policy.json + model.safetensors)."""
+
+
+def task_list(names: tuple[str, ...]) -> tuple[str, ...]:
     import sugar_envs
 
     known = sugar_envs.task_ids()
-    if names == ["all"]:
+    if tuple(names) == ("all",):
         return tuple(known)
     unknown = [n for n in names if n not in known]
     if unknown:
-        raise SystemExit(f"unknown task(s) {unknown}; registered: {known} (or 'all')")
+        raise ValueError(f"unknown task(s) {unknown}; registered: {known} (or 'all')")
     return tuple(dict.fromkeys(names))
 
 
-def cmd_collect(args: argparse.Namespace) -> int:
-    from sugar_policy.bc.collect import CollectConfig, collect, format_reports
+def run_collect(config: CollectConfig) -> int:
+    from sugar_policy.bc.collect import collect, format_reports
 
-    config = CollectConfig(tasks=_task_list(args.tasks), demos=args.demos, out=Path(args.out),
-                           variations=args.variations, seed=args.seed, workers=args.workers,
-                           num_points=args.num_points, max_failures=args.max_failures,
-                           env_kwargs={"robot_mesh": args.robot_mesh})
+    config = replace(config, tasks=task_list(config.tasks))
     start = time.perf_counter()
     try:
         reports = collect(config)
@@ -46,159 +99,135 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_inspect(args: argparse.Namespace) -> int:
+def run_inspect(command: InspectCommand) -> int:
     from sugar_policy.bc.demo_format import DemoFile, demo_path
     from sugar_policy.bc.inspect_demos import render_episode, summarise
 
-    print(summarise(args.dir))
-    if args.render is not None:
-        files = sorted(Path(args.dir).glob("*.h5"))
-        task = args.task or files[0].stem
-        with DemoFile(demo_path(args.dir, task)) as demo:
-            seed = args.seed if args.seed is not None else demo.seeds[0]
+    print(summarise(command.dir))
+    if command.render or command.picture:
+        files = sorted(Path(command.dir).glob("*.h5"))
+        task = command.task or files[0].stem
+        with DemoFile(demo_path(command.dir, task)) as demo:
+            seed = command.seed if command.seed is not None else demo.seeds[0]
             if seed not in demo.seeds:
-                raise SystemExit(f"{task} has no episode with seed {seed}; seeds: {demo.seeds}")
-            out = Path(args.render or Path(args.dir) / f"{task}_seed{seed}.png")
+                raise ValueError(f"{task} has no episode with seed {seed}; seeds: {demo.seeds}")
+            out = Path(command.picture or Path(command.dir) / f"{task}_seed{seed}.png")
             render_episode(demo.episode(seed), out, f"{task} (seed {seed})")
         print(f"wrote {out}")
     return 0
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from sugar_policy.bc.train import TrainConfig, train
+def collect_into_cache(config: TrainConfig) -> TrainConfig:
+    """``config`` with ``data`` set: its demos collected into ``$SUGAR_CACHE/demos`` (reused when there)."""
+    from sugar_envs.cache import cache_dir
+    from sugar_envs.observation import ObservationConfig
+    from sugar_envs.options import EnvOptions
+    from sugar_policy.bc.collect import collect
+    from sugar_policy.model.config import PRESETS
+    from sugar_policy.trainer import init_distributed
 
-    config = TrainConfig(tasks=_task_list(args.tasks), out=args.out, demos=args.demos, preset=args.preset,
-                         steps=args.steps, batch_size=args.batch_size,
-                         lr=TrainConfig.lr if args.lr is None else args.lr, seed=args.seed, data=args.data,
-                         variations=args.variations, init=args.init, num_workers=args.workers,
-                         save_every=args.save_every, device=args.device, warmup_steps=args.warmup_steps,
-                         yaw_augmentation=args.yaw_augmentation, offset_penalty=args.offset_penalty,
-                         time_budget_s=None if args.minutes is None else 60 * args.minutes,
-                         text_backend=args.text_backend, text_checkpoint=args.text_checkpoint,
-                         text_model_name=args.text_model_name, text_feature_dim=args.text_feature_dim)
-    if args.threads is not None:
+    data = cache_dir() / "demos"
+    rank, world = init_distributed()
+    if rank == 0:
+        points = PRESETS[config.preset].num_points
+        collect(CollectConfig(tasks=config.tasks, demos=config.demos, out=str(data), variations=config.variations,
+                              env=EnvOptions(observation=ObservationConfig(num_points=points))))
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+    return replace(config, data=str(data))
+
+
+def run_train(command: TrainCommand) -> int:
+    from sugar_policy.bc.train import train
+
+    config = replace(command.config, tasks=task_list(command.config.tasks))
+    if command.threads is not None:
         import torch
 
-        torch.set_num_threads(args.threads)
-    last = train(config, resume=args.resume)
-    print(f"checkpoint {last}")
+        torch.set_num_threads(command.threads)
+    if config.data is None:
+        config = collect_into_cache(config)
+    print(f"checkpoint {train(config, resume=command.resume)}")
     return 0
 
 
-def _policy_tasks_out(args: argparse.Namespace, default_out: str):
-    """The policy of --checkpoint, the tasks (default: those it was trained on) and the output directory
-    (default: RUN_DIR/<default_out>)."""
-    from sugar_policy.bc.evaluate import load_policy
+def _policy_tasks_out(config: EvalConfig | HeldoutConfig, folder: str):
+    """The policy of ``config.checkpoint``, its tasks (default: those it was trained on) and the output directory
+    (default: RUN/<folder>)."""
+    from sugar_policy.model.policy import SugarPolicy
+    from sugar_policy.model.pretrained import run_root
 
-    policy = load_policy(args.checkpoint, args.device)
-    tasks = _task_list(args.tasks) if args.tasks else policy.train_config.tasks
-    return policy, tasks, Path(args.out) if args.out else policy.run_dir / default_out
+    policy = SugarPolicy.from_pretrained(config.checkpoint, config.device)
+    tasks = task_list(config.tasks) if config.tasks else policy.tasks
+    return policy, tasks, Path(config.out) if config.out else run_root(policy.source) / folder
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
+def run_eval(config: EvalConfig) -> int:
+    import sugar_envs
     from sugar_policy.bc.collect import git_commit, parse_variations
     from sugar_policy.bc.evaluate import evaluate_task, format_table
 
-    policy, tasks, out = _policy_tasks_out(args, "eval")
-    import sugar_envs
-
-    reports = [evaluate_task(policy, task, args.episodes, args.seed,
-                             parse_variations(args.variations, sugar_envs.get_task(task).num_variations),
-                             record=args.record, out=out, commit=git_commit()) for task in tasks]
+    policy, tasks, out = _policy_tasks_out(config, "eval")
+    reports = [evaluate_task(policy, task, config.episodes, config.seed,
+                             parse_variations(config.variations, sugar_envs.get_task(task).num_variations),
+                             record=config.record, out=out, commit=git_commit()) for task in tasks]
     print(format_table(reports))
     print(f"per-task JSON in {out}")
     return 0
 
 
-def cmd_heldout(args: argparse.Namespace) -> int:
+def run_heldout(config: HeldoutConfig) -> int:
     from sugar_policy.bc.heldout import format_errors, keystep_errors, write_report
 
-    policy, tasks, out = _policy_tasks_out(args, "heldout")
+    policy, tasks, out = _policy_tasks_out(config, "heldout")
     for task in tasks:
-        report = keystep_errors(policy, args.data, task)
+        report = keystep_errors(policy, config.data, task)
         print(format_errors(report))
         print(f"wrote {write_report(report, out)}")
     return 0
 
 
+def run_convert(command: ConvertCommand) -> int:
+    from sugar_policy.model.pretrained import convert_legacy
+
+    print(f"wrote {convert_legacy(command.source, command.out)}")
+    return 0
+
+
+COMMANDS = {
+    "collect": (CollectConfig, run_collect),
+    "inspect": (InspectCommand, run_inspect),
+    "train": (TrainCommand, run_train),
+    "eval": (EvalConfig, run_eval),
+    "heldout": (HeldoutConfig, run_heldout),
+    "convert": (ConvertCommand, run_convert),
+}
+
+
+def parse_command(name: str, args: list[str]):
+    """The config of command ``name`` from its arguments (earlier spellings accepted)."""
+    config_type = COMMANDS[name][0]
+    args = [LEGACY_FLAGS.get(name, {}).get(arg, arg) for arg in args]
+    return tyro.cli(config_type, args=args, prog=f"sugar-bc {name}", description=config_type.__doc__)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="sugar-bc", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = parser.add_subparsers(dest="command", required=True)
-
-    c = commands.add_parser("collect", help="record scripted-expert demos")
-    c.add_argument("--tasks", nargs="+", required=True, help="task ids, or 'all'")
-    c.add_argument("--demos", type=int, default=10, help="successful demos per task")
-    c.add_argument("--variations", default="0", help="'0', 'all' or a list like '0,3,5'")
-    c.add_argument("--seed", type=int, default=0, help="first episode seed (attempt i uses seed + i)")
-    c.add_argument("--out", required=True, help="output directory")
-    c.add_argument("--workers", type=int, default=1, help="parallel processes")
-    c.add_argument("--num-points", type=int, default=4096)
-    c.add_argument("--robot-mesh", choices=("lowpoly", "full"), default="lowpoly")
-    c.add_argument("--max-failures", type=int, default=None, help="expert failures tolerated per task")
-    c.set_defaults(run=cmd_collect)
-
-    i = commands.add_parser("inspect", help="summarise a demo directory")
-    i.add_argument("dir")
-    i.add_argument("--render", metavar="PNG", nargs="?", const="", default=None,
-                   help="write a picture of one episode (default path DIR/<task>_seed<seed>.png)")
-    i.add_argument("--task", default=None, help="task of the rendered episode (default: the first file)")
-    i.add_argument("--seed", type=int, default=None, help="seed of the rendered episode (default: the first)")
-    i.set_defaults(run=cmd_inspect)
-
-    t = commands.add_parser("train", help="behaviour-clone the SUGAR policy")
-    t.add_argument("--tasks", nargs="+", required=True, help="task ids, or 'all'")
-    t.add_argument("--demos", type=int, default=10, help="demos per task")
-    t.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
-    t.add_argument("--steps", type=int, default=3000)
-    t.add_argument("--minutes", type=float, default=None, help="stop after this much training time")
-    t.add_argument("--batch-size", type=int, default=8)
-    t.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig.lr)")
-    t.add_argument("--warmup-steps", type=int, default=100)
-    t.add_argument("--yaw-augmentation", type=float, default=0.0,
-                   help="max angle (rad) of a random rigid turn of each training scene about the vertical")
-    t.add_argument("--offset-penalty", type=float, default=0.0,
-                   help="weight of a penalty on the squared position offset of the head (0 = SUGAR's loss)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--data", default=None, help="demo directory (default: collect into the cache)")
-    t.add_argument("--variations", default="0", help="variations collected when --data is not given")
-    t.add_argument("--init", default=None, help="checkpoint to load by parameter name and shape")
-    t.add_argument("--out", required=True, help="run directory")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    t.add_argument("--workers", type=int, default=0, help="data-loader processes")
-    t.add_argument("--save-every", type=int, default=500)
-    t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    t.add_argument("--text-backend", choices=("minilm", "openclip"), default="minilm")
-    t.add_argument("--text-checkpoint", default=None, help="text encoder weights (openclip: required)")
-    t.add_argument("--text-model-name", default=None, help="openclip model name, e.g. ViT-B-32")
-    t.add_argument("--text-feature-dim", type=int, default=None, help="openclip text feature size")
-    t.set_defaults(run=cmd_train)
-
-    e = commands.add_parser("eval", help="evaluate a trained policy on new scenes")
-    e.add_argument("--checkpoint", required=True, help="run directory or checkpoint file")
-    e.add_argument("--tasks", nargs="+", default=None, help="default: the tasks the policy was trained on")
-    e.add_argument("--episodes", type=int, default=25)
-    e.add_argument("--seed", type=int, default=200, help="episode i uses seed + i")
-    e.add_argument("--variations", default="0")
-    e.add_argument("--record", type=int, default=0, help="write a picture strip of the first N episodes")
-    e.add_argument("--out", default=None, help="JSON directory (default RUN_DIR/eval)")
-    e.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    e.set_defaults(run=cmd_eval)
-
-    h = commands.add_parser("heldout", help="teacher-forced keystep errors on held-out demos (no simulator)")
-    h.add_argument("--checkpoint", required=True, help="run directory or checkpoint file")
-    h.add_argument("--data", required=True, help="demo directory of held-out demos (other seeds than training)")
-    h.add_argument("--tasks", nargs="+", default=None, help="default: the tasks the policy was trained on")
-    h.add_argument("--out", default=None, help="JSON directory (default RUN_DIR/heldout)")
-    h.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    h.set_defaults(run=cmd_heldout)
-
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        asked_help = bool(argv) and argv[0] in ("-h", "--help")
+        print(__doc__.strip(), file=sys.stdout if asked_help else sys.stderr)
+        return 0 if asked_help else 2
+    name = argv[0]
     try:
-        return args.run(args)
+        parsed = parse_command(name, argv[1:])
+    except SystemExit as exit_:  # --help, or a bad option or value: tyro has printed why
+        return int(exit_.code or 0)
+    try:
+        return COMMANDS[name][1](parsed)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as error:
-        print(f"sugar-bc {args.command}: error: {error}", file=sys.stderr)
+        print(f"sugar-bc {name}: error: {error}", file=sys.stderr)
         return 2
 
 

@@ -11,7 +11,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sugar_envs.assets import add_box, grip_material, new_builder, rotate_z, yaw_pose
+from sugar_envs.assets import add_box, grip_material, new_builder, yaw_pose
+from sugar_envs.base_task import to_yaw_frame
+from sugar_envs.geometry import rotate_z
+from sugar_envs.registry import Variations
 
 INNER_HALF_WIDTH = 0.11
 """Half the inner width (m) of the safe, across its opening."""
@@ -25,6 +28,8 @@ SHELF_THICKNESS = 0.015
 ROOF_BOTTOM = 0.48
 SHELF_NAMES = ("bottom", "middle", "top")
 SHELF_ORDINALS = ("first", "second", "third")
+SHELF_VARIATIONS = Variations("shelf", ("s", "o"), tuple(zip(SHELF_NAMES, SHELF_ORDINALS, strict=True)))
+"""Variation = shelf (0 bottom, 1 middle, 2 top), filling ``{s}`` with its name and ``{o}`` with its ordinal."""
 
 NOTE_HALF = (0.08, 0.03, 0.01)
 """Half sizes (m) of a stack of bank notes: 16 x 6 x 2 cm (length along its x, width along y)."""
@@ -80,12 +85,8 @@ def safe_to_world(origin, yaw: float, local) -> np.ndarray:
 
 def world_to_safe(safe, points: torch.Tensor) -> torch.Tensor:
     """(B, 3) world points in the frame of the ``safe`` actor (B, 3)."""
-    offset = points - safe.pose.p
     w, _, _, z = safe.pose.q.unbind(1)
-    yaw = 2 * torch.atan2(z, w)
-    cos, sin = torch.cos(yaw), torch.sin(yaw)
-    return torch.stack([cos * offset[:, 0] + sin * offset[:, 1], -sin * offset[:, 0] + cos * offset[:, 1],
-                        offset[:, 2]], dim=1)
+    return to_yaw_frame(points - safe.pose.p, 2 * torch.atan2(z, w))
 
 
 def place_safe(safe, origin, yaw: float) -> None:

@@ -21,19 +21,15 @@ import numpy as np
 import sapien
 import torch
 from mani_skill.utils.building import actors
-from transforms3d.euler import euler2quat, quat2euler
+from transforms3d.euler import quat2euler
 
-from sugar_envs.approach import wrap_quarter_turn
-from sugar_envs.base_task import (
-    SugarTaskEnv,
-    keystep,
-    other_colour_indices,
-    sample_separated,
-    set_actor_colour,
-    top_down_quat,
-)
+from sugar_envs.actions import keystep
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv, set_actor_colour
 from sugar_envs.colors import COLOURS
-from sugar_envs.registry import register_task
+from sugar_envs.geometry import top_down_quat, wrap_quarter_turn
+from sugar_envs.registry import Variations, register_task
+from sugar_envs.sampling import other_colour_indices, sample_separated
 
 CUBE_HALF_SIZE = 0.02
 SPAWN_LOW = (-0.15, -0.2)
@@ -51,13 +47,12 @@ LIFT_HEIGHT = 0.12
 @register_task(
     "SugarPickLift-v0",
     keystep_limit=4,
-    variations=len(COLOURS),
+    variations=Variations.colours(COLOURS),
     instructions=("pick up the {c} block and lift it up to the target", "grasp the {c} block to the target",
                   "lift the {c} block up to the target"),
 )
 class PickLift(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.cubes = [
             actors.build_cube(self.scene, CUBE_HALF_SIZE, color=[1, 1, 1, 1], name=f"cube_{i}",
                               initial_pose=sapien.Pose(p=[0.1 * i, 0, CUBE_HALF_SIZE]))
@@ -67,13 +62,12 @@ class PickLift(SugarTaskEnv):
                                         body_type="kinematic", add_collision=False,
                                         initial_pose=sapien.Pose(p=[0, 0, 0.25]))
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         xy = sample_separated(self.rng, 3, SPAWN_LOW, SPAWN_HIGH, MIN_SEPARATION)
         colours = [self.variation, *other_colour_indices(self.rng, self.variation, 2)]
         for cube, position, colour in zip(self.cubes, xy, colours, strict=True):
             yaw = self.rng.uniform(-np.pi, np.pi)
-            cube.set_pose(sapien.Pose(p=[*position, CUBE_HALF_SIZE], q=euler2quat(0, 0, yaw)))
+            cube.set_pose(yaw_pose([*position, CUBE_HALF_SIZE], yaw))
             set_actor_colour(cube, COLOURS[colour].rgb)
         self.zone.set_pose(sapien.Pose(p=self.rng.uniform(ZONE_LOW, ZONE_HIGH)))
 

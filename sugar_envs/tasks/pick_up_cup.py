@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import numpy as np
 import sapien
-import torch
-from transforms3d.euler import euler2quat
 
-from sugar_envs.approach import tool_yaw, wrap_half_turn
-from sugar_envs.base_task import SugarTaskEnv, keystep, other_colour_indices, set_actor_colour, top_down_quat
+from sugar_envs.actions import keystep
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv, set_actor_colour
 from sugar_envs.colors import COLOURS
-from sugar_envs.registry import register_task
-from sugar_envs.robot import BASE_POSE
+from sugar_envs.geometry import ROBOT_BASE_POSITION, heading, tool_yaw, top_down_quat, wrap_half_turn
+from sugar_envs.registry import Variations, register_task
+from sugar_envs.sampling import other_colour_indices
 from sugar_envs.shapes import add_disc, add_tube, tube_mesh_file
 
 CUP_OUTER_RADIUS = 0.035
@@ -42,7 +42,7 @@ CUP_DENSITY = 700.0
 """kg/m^3 (plastic-like): about 110 g per cup."""
 CUP_FRICTION = 1.0
 CUP_SPACING = 0.14
-"""Distance (m) between the two cup centres (the issue asks for at least 10 cm)."""
+"""Distance (m) between the two cup centres (the task asks for at least 10 cm, docs/tasks.md)."""
 TASK_LOW = (-0.12, -0.15)
 TASK_HIGH = (0.08, 0.15)
 """Workspace box (m) of the task centre (the midpoint between the cups)."""
@@ -60,12 +60,11 @@ LIFT_CLEARANCE = 0.03
 @register_task(
     "SugarPickUpCup-v0",
     keystep_limit=3,
-    variations=len(COLOURS),
+    variations=Variations.colours(COLOURS),
     instructions=("pick up the {c} cup", "grasp the {c} cup and lift it", "lift the {c} cup"),
 )
 class PickUpCup(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         friction = sapien.pysapien.physx.PhysxMaterial(CUP_FRICTION, CUP_FRICTION, 0.0)
         self.cups = []
         for index in range(2):
@@ -80,15 +79,14 @@ class PickUpCup(SugarTaskEnv):
             builder.initial_pose = sapien.Pose(p=[0.2 * index, 0.3, 0])
             self.cups.append(builder.build(name=f"cup_{index}"))
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         centre = self.rng.uniform(TASK_LOW, TASK_HIGH)
         yaw = self.rng.uniform(-np.pi, np.pi)
-        offset = CUP_SPACING / 2 * np.array([np.cos(yaw), np.sin(yaw)])
+        offset = CUP_SPACING / 2 * heading(yaw)
         colours = [self.variation, *other_colour_indices(self.rng, self.variation, 1)]
         for cup, side, colour in zip(self.cups, (1, -1), colours, strict=True):
             spin = self.rng.uniform(-np.pi, np.pi)
-            cup.set_pose(sapien.Pose(p=[*(centre + side * offset), 0.0], q=euler2quat(0, 0, spin)))
+            cup.set_pose(yaw_pose([*(centre + side * offset), 0.0], spin))
             set_actor_colour(cup, COLOURS[colour].rgb)
 
     @property
@@ -120,8 +118,8 @@ class PickUpCup(SugarTaskEnv):
         from the distractor (the outer finger then stays clear of it), and of those the nearest to the robot's
         base (the arm reaches it most easily)."""
         angles = np.linspace(-np.pi, np.pi, GRASP_SIDES, endpoint=False)
-        sides = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        sides = heading(angles)
         towards_distractor = (distractor - cup)[:2]
         sides = sides[sides @ towards_distractor <= 0]
-        distance_to_base = np.linalg.norm(cup[:2] + CUP_OUTER_RADIUS * sides - BASE_POSE.p[:2], axis=1)
+        distance_to_base = np.linalg.norm(cup[:2] + CUP_OUTER_RADIUS * sides - ROBOT_BASE_POSITION[:2], axis=1)
         return sides[np.argmin(distance_to_base)]

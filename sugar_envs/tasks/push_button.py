@@ -22,12 +22,13 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from transforms3d.euler import euler2quat
 
-from sugar_envs.approach import tool_yaw, wrap_quarter_turn
-from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
+from sugar_envs.actions import keystep
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv
 from sugar_envs.colors import COLOURS
-from sugar_envs.registry import register_task
+from sugar_envs.geometry import tool_yaw, top_down_quat, wrap_quarter_turn
+from sugar_envs.registry import Variations, register_task
 from sugar_envs.shapes import CYLINDER_UPRIGHT
 
 BUTTON_COLOURS = tuple(colour for colour in COLOURS if colour.name not in ("red", "lime"))
@@ -65,13 +66,12 @@ CAP_GREEN = (0.0, 1.0, 0.0, 1.0)
 @register_task(
     "SugarPushButton-v0",
     keystep_limit=2,
-    variations=len(BUTTON_COLOURS),
+    variations=Variations.colours(BUTTON_COLOURS),
     instructions=("push the {c} button", "push down the {c} button", "press the button with the {c} base",
                   "press the {c} button"),
 )
 class PushButton(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         builder = self.scene.create_articulation_builder()
         self.base_material = sapien.render.RenderMaterial(base_color=[1, 1, 1, 1])
         housing = builder.create_link_builder()
@@ -112,19 +112,14 @@ class PushButton(SugarTaskEnv):
         self.plunger_joint.set_drive_target(0.0)
         self._cap_pressed = False
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         centre = self.rng.uniform(TASK_LOW, TASK_HIGH)
         self.yaw = self.rng.uniform(-np.pi, np.pi)
-        self.button.set_pose(sapien.Pose(p=[*centre, 0.0], q=euler2quat(0, 0, self.yaw)))
+        self.button.set_pose(yaw_pose([*centre, 0.0], self.yaw))
         self.button.set_qpos(torch.zeros(1, 1))
         self.button.set_qvel(torch.zeros(1, 1))
         self.base_material.set_base_color([*BUTTON_COLOURS[self.variation].rgb, 1.0])
         self._show_pressed(False)
-
-    def instructions(self) -> list[str]:
-        colour = BUTTON_COLOURS[self.variation].name
-        return [template.format(c=colour) for template in self.spec.instruction_templates]
 
     def travel(self) -> torch.Tensor:
         """How far (m) the plunger is pushed in, per scene."""

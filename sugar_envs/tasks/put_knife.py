@@ -23,11 +23,19 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sugar_envs.assets import add_box, grip_material, new_builder, rotate_z, yaw_pose
-from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
-from sugar_envs.grasps import MIN_APPROACH_OFFSET, approach_offset, camera_up_for, horizontal_quat
-from sugar_envs.registry import register_task
-from sugar_envs.robot import BASE_POSE
+from sugar_envs.actions import keystep
+from sugar_envs.assets import add_box, grip_material, new_builder, yaw_pose
+from sugar_envs.base_task import SugarTaskEnv, to_yaw_frame
+from sugar_envs.geometry import (
+    MIN_APPROACH_OFFSET,
+    ROBOT_BASE_POSITION,
+    approach_offset,
+    camera_up_for,
+    horizontal_quat,
+    rotate_z,
+    top_down_quat,
+)
+from sugar_envs.registry import Variations, register_task
 
 BLADE_HALF = (0.0015, 0.0125, 0.06)
 """Blade half sizes (m): thickness along the knife's x, width along y, length along z (the knife's axis)."""
@@ -71,15 +79,14 @@ RELEASE_HEIGHT = 0.016
 @register_task(
     "SugarPutKnife-v0",
     keystep_limit=4,
-    variations=1,
+    variations=Variations.single(),
     instructions=("put the knife on the chopping board",
                   "slide the knife out of the knife block and put it down on the chopping board",
                   "place the knife on the chopping board", "pick up the knife and leave it on the chopping board",
                   "move the knife from the holder to the chopping board"),
 )
 class PutKnife(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.knife = self._build_knife()
         self.block = self._build_block()
         board = new_builder(self.scene, (0, -0.3, BOARD_HALF[2]))
@@ -109,8 +116,7 @@ class PutKnife(SugarTaskEnv):
                     (0, sign * (SLOT_HALF[1] + BLOCK_WALL / 2), wall_z), wood)
         return builder.build_kinematic(name="knife_block")
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         centre = self.rng.uniform(TASK_LOW, TASK_HIGH)
         self.task_yaw = self.rng.uniform(-np.pi, np.pi)
         half_offset = rotate_z([0.0, BOARD_DISTANCE / 2], self.task_yaw)
@@ -122,10 +128,9 @@ class PutKnife(SugarTaskEnv):
 
     def evaluate(self) -> dict:
         offset = self.knife.pose.p - self.board.pose.p
-        yaw = torch.as_tensor(self.task_yaw, dtype=offset.dtype)
-        local_x = torch.cos(yaw) * offset[:, 0] + torch.sin(yaw) * offset[:, 1]
-        local_y = -torch.sin(yaw) * offset[:, 0] + torch.cos(yaw) * offset[:, 1]
-        over = (local_x.abs() < BOARD_HALF[0] - BOARD_MARGIN) & (local_y.abs() < BOARD_HALF[1] - BOARD_MARGIN)
+        local = to_yaw_frame(offset, torch.as_tensor(self.task_yaw, dtype=offset.dtype))
+        over = ((local[:, 0].abs() < BOARD_HALF[0] - BOARD_MARGIN)
+                & (local[:, 1].abs() < BOARD_HALF[1] - BOARD_MARGIN))
         resting = offset[:, 2] - BOARD_HALF[2] < RESTING_HEIGHT
         released = ~self.agent.is_grasping(self.knife)
         return {"success": over & resting & released, "over_board": over, "resting": resting,
@@ -148,7 +153,7 @@ class PutKnife(SugarTaskEnv):
         # handle (flat, or on its edge from where it tips flat): put its middle near the board centre
         yaw = np.arctan2(approach[1], approach[0]) + (0.0 if camera_up_for(approach, handle) else np.pi)
         place_quat = top_down_quat(yaw)
-        to_base = np.array([*(BASE_POSE.p[:2] - board[:2]), 0.0])
+        to_base = np.array([*(ROBOT_BASE_POSITION[:2] - board[:2]), 0.0])
         middle = board + PLACE_SHIFT * to_base / np.linalg.norm(to_base)
         place = middle + HANDLE_CENTRE * approach + [0, 0, BOARD_HALF[2] + RELEASE_HEIGHT]
         return [

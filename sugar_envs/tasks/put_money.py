@@ -23,15 +23,16 @@ to the shelf's height or ``MAX_LIFT``); 4. in front of the shelf, the notes poin
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from sugar_envs.assets import rotate_z, yaw_pose
-from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
+from sugar_envs.actions import keystep
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv
+from sugar_envs.geometry import rotate_z, top_down_quat
 from sugar_envs.registry import register_task
 from sugar_envs.tasks._safe import (
     NOTE_HALF,
-    SHELF_NAMES,
     SHELF_TOPS,
+    SHELF_VARIATIONS,
     build_notes,
     build_safe,
     on_shelf,
@@ -68,18 +69,16 @@ flange) stays outside; the wrist camera (5.8 cm) passes below the front edge of 
 @register_task(
     "SugarPutMoney-v0",
     keystep_limit=5,
-    variations=len(SHELF_NAMES),
+    variations=SHELF_VARIATIONS,
     instructions=("put the money away in the safe on the {s} shelf", "leave the money on the {s} shelf on the safe",
                   "place the stack of bank notes on the {s} shelf of the safe"),
 )
 class PutMoney(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.safe = build_safe(self.scene)
         self.notes = build_notes(self.scene, "bank_notes")
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         self.origin = self.rng.uniform(TASK_LOW, TASK_HIGH)
         # safe frame x = the opening's outward normal
         self.safe_yaw = FACING_AT_ZERO + self.rng.uniform(0.0, np.pi / 2)
@@ -87,10 +86,6 @@ class PutMoney(SugarTaskEnv):
         local = [self.rng.uniform(*NOTE_DISTANCE), self.rng.uniform(-NOTE_LATERAL, NOTE_LATERAL), NOTE_HALF[2]]
         self.note_yaw = self.safe_yaw + self.rng.uniform(-NOTE_YAW, NOTE_YAW)
         self.notes.set_pose(yaw_pose(safe_to_world(self.origin, self.safe_yaw, local), self.note_yaw))
-
-    def instructions(self) -> list[str]:
-        shelf = SHELF_NAMES[self.variation]
-        return [template.format(s=shelf) for template in self.spec.instruction_templates]
 
     def evaluate(self) -> dict:
         placed = on_shelf(world_to_safe(self.safe, self.notes.pose.p), self.variation)

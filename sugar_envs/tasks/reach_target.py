@@ -21,16 +21,12 @@ import sapien
 import torch
 from mani_skill.utils.building import actors
 
-from sugar_envs.base_task import (
-    DOWN_QUAT,
-    SugarTaskEnv,
-    keystep,
-    other_colour_indices,
-    sample_separated,
-    set_actor_colour,
-)
+from sugar_envs.actions import keystep
+from sugar_envs.base_task import SugarTaskEnv, set_actor_colour
 from sugar_envs.colors import COLOURS
-from sugar_envs.registry import register_task
+from sugar_envs.geometry import DOWN_QUAT
+from sugar_envs.registry import Variations, register_task
+from sugar_envs.sampling import other_colour_indices, sample_separated
 
 TARGET_RADIUS = 0.025
 """Sphere radius (m); success when the tool is inside the target sphere."""
@@ -42,12 +38,11 @@ MIN_SEPARATION = 0.2
 @register_task(
     "SugarReachTarget-v0",
     keystep_limit=1,
-    variations=len(COLOURS),
+    variations=Variations.colours(COLOURS),
     instructions=("reach the {c} target", "touch the {c} ball with the panda gripper", "reach the {c} sphere"),
 )
 class ReachTarget(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.spheres = [
             actors.build_sphere(self.scene, TARGET_RADIUS, color=[1, 1, 1, 1], name=f"sphere_{i}",
                                 body_type="kinematic", add_collision=False,
@@ -55,8 +50,7 @@ class ReachTarget(SugarTaskEnv):
             for i in range(3)
         ]
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         centres = sample_separated(self.rng, 3, SPAWN_LOW, SPAWN_HIGH, MIN_SEPARATION)
         colours = [self.variation, *other_colour_indices(self.rng, self.variation, 2)]
         for sphere, centre, colour in zip(self.spheres, centres, colours, strict=True):

@@ -24,11 +24,13 @@ import numpy as np
 import sapien
 import torch
 from mani_skill.utils.building import actors
-from transforms3d.euler import euler2quat
 
-from sugar_envs.approach import open_fingers_clear, tool_yaw, wrap_quarter_turn
-from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
-from sugar_envs.registry import register_task
+from sugar_envs.actions import keystep
+from sugar_envs.approach import open_fingers_clear
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv
+from sugar_envs.geometry import heading, tool_yaw, top_down_quat, wrap_quarter_turn
+from sugar_envs.registry import Variations, register_task
 
 BLOCK_HALF_SIZE = 0.0225
 BLOCK_COLOUR = (0.9, 0.1, 0.1, 1.0)
@@ -57,15 +59,14 @@ APPROACH_CLEARANCE = 0.01
 @register_task(
     "SugarSlideBlock-v0",
     keystep_limit=2,
-    variations=1,
+    variations=Variations.single(),
     keep_table=True,
     instructions=("slide the block to target", "slide the block onto the target",
                   "push the block until it is sitting on top of the target", "slide the block towards the green target",
                   "cover the target with the block by pushing the block in its direction"),
 )
 class SlideBlock(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.block = actors.build_cube(self.scene, BLOCK_HALF_SIZE, color=list(BLOCK_COLOUR), name="block",
                                        initial_pose=sapien.Pose(p=[0, 0.3, BLOCK_HALF_SIZE]))
         builder = self.scene.create_actor_builder()
@@ -74,14 +75,12 @@ class SlideBlock(SugarTaskEnv):
         builder.initial_pose = sapien.Pose(p=[0.1, 0.3, TARGET_THICKNESS / 2])
         self.target = builder.build_kinematic(name="target")
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         centre = self.rng.uniform(TASK_LOW, TASK_HIGH)
         yaw = self.rng.uniform(-np.pi, np.pi)
-        half_push = PUSH_DISTANCE / 2 * np.array([np.cos(yaw), np.sin(yaw)])
-        quat = euler2quat(0, 0, yaw)
-        self.block.set_pose(sapien.Pose(p=[*(centre - half_push), BLOCK_HALF_SIZE], q=quat))
-        self.target.set_pose(sapien.Pose(p=[*(centre + half_push), TARGET_THICKNESS / 2], q=quat))
+        half_push = PUSH_DISTANCE / 2 * heading(yaw)
+        self.block.set_pose(yaw_pose([*(centre - half_push), BLOCK_HALF_SIZE], yaw))
+        self.target.set_pose(yaw_pose([*(centre + half_push), TARGET_THICKNESS / 2], yaw))
 
     def evaluate(self) -> dict:
         offset = torch.linalg.norm(self.block.pose.p[:, :2] - self.target.pose.p[:, :2], dim=1)

@@ -23,9 +23,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sugar_envs.assets import add_box, add_vertical_cylinder, grip_material, new_builder, rotate_z, yaw_pose
-from sugar_envs.base_task import SugarTaskEnv, keystep, top_down_quat
-from sugar_envs.registry import register_task
+from sugar_envs.actions import keystep
+from sugar_envs.assets import add_box, add_vertical_cylinder, grip_material, new_builder, yaw_pose
+from sugar_envs.base_task import SugarTaskEnv
+from sugar_envs.geometry import rotate_z, top_down_quat, wrap_half_turn
+from sugar_envs.registry import Variations, register_task
 
 BODY_RADIUS = 0.032
 BODY_HEIGHT = 0.15
@@ -68,14 +70,13 @@ RELEASE_HEIGHT = 0.005
 @register_task(
     "SugarStackWine-v0",
     keystep_limit=6,
-    variations=1,
+    variations=Variations.single(),
     instructions=("stack wine bottle", "slide the bottle onto the wine rack", "put the wine away",
                   "leave the wine on the shelf", "grasp the bottle and put it away",
                   "place the wine bottle on the wine rack"),
 )
 class StackWine(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.bottle = self._build_bottle()
         self.rack = self._build_rack()
 
@@ -109,8 +110,7 @@ class StackWine(SugarTaskEnv):
                     (0, sign * (SLOT_HALF_WIDTH + RACK_WALL / 2), wall_z), wood)
         return builder.build_kinematic(name="wine_rack")
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         origin = self.rng.uniform(TASK_LOW, TASK_HIGH)
         self.task_yaw = self.rng.uniform(-TASK_ROTATION, TASK_ROTATION)
         offset = BOTTLE_OFFSET + self.rng.uniform(-BOTTLE_JITTER, BOTTLE_JITTER, size=2)
@@ -130,7 +130,7 @@ class StackWine(SugarTaskEnv):
     def expert_keysteps(self) -> list[np.ndarray]:
         bottle = self.actor_position(self.bottle)
         slot = self.actor_position(self.rack)
-        quat = top_down_quat((self.task_yaw + np.pi / 2) % np.pi - np.pi / 2)
+        quat = top_down_quat(wrap_half_turn(self.task_yaw))
         neck = bottle + [0, 0, NECK_GRASP_HEIGHT]
         carry_z = RACK_BASE_HEIGHT + RACK_WALL_HEIGHT + CARRY_CLEARANCE + NECK_GRASP_HEIGHT
         release_z = RACK_BASE_HEIGHT + RELEASE_HEIGHT + NECK_GRASP_HEIGHT

@@ -25,17 +25,17 @@ front of the safe, release.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from sugar_envs.assets import rotate_z, yaw_pose
-from sugar_envs.base_task import SugarTaskEnv, keystep
-from sugar_envs.grasps import horizontal_quat, reachable_approach
+from sugar_envs.actions import keystep
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv
+from sugar_envs.geometry import horizontal_quat, reachable_approach, rotate_z
 from sugar_envs.registry import register_task
 from sugar_envs.tasks._safe import (
     NOTE_HALF,
     SHELF_NAMES,
-    SHELF_ORDINALS,
     SHELF_TOPS,
+    SHELF_VARIATIONS,
     build_notes,
     build_safe,
     place_safe,
@@ -78,15 +78,13 @@ def _instructions() -> tuple[str, ...]:
     return templates + tuple(t.replace("{s}", "{o}") for t in templates)
 
 
-@register_task("SugarTakeMoney-v0", keystep_limit=4, variations=len(SHELF_NAMES), instructions=_instructions())
+@register_task("SugarTakeMoney-v0", keystep_limit=4, variations=SHELF_VARIATIONS, instructions=_instructions())
 class TakeMoney(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         self.safe = build_safe(self.scene)
         self.notes = [build_notes(self.scene, f"bank_notes_{name}") for name in SHELF_NAMES]
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         # safe frame x = the opening's outward normal, facing the robot (-x) at rotation 0
         self.safe_yaw = np.pi + self.rng.uniform(-np.pi / 2, np.pi / 2)
         normal = rotate_z([1.0, 0.0], self.safe_yaw)
@@ -100,10 +98,6 @@ class TakeMoney(SugarTaskEnv):
     @property
     def target(self):
         return self.notes[self.variation]
-
-    def instructions(self) -> list[str]:
-        names = {"s": SHELF_NAMES[self.variation], "o": SHELF_ORDINALS[self.variation]}
-        return [template.format(**names) for template in self.spec.instruction_templates]
 
     def evaluate(self) -> dict:
         local = world_to_safe(self.safe, self.target.pose.p)

@@ -26,9 +26,12 @@ import sapien
 import torch
 from transforms3d.euler import euler2quat
 
-from sugar_envs.approach import open_fingers_clear, tool_yaw
-from sugar_envs.base_task import SugarTaskEnv, keystep
-from sugar_envs.registry import register_task
+from sugar_envs.actions import keystep
+from sugar_envs.approach import open_fingers_clear
+from sugar_envs.assets import yaw_pose
+from sugar_envs.base_task import SugarTaskEnv
+from sugar_envs.geometry import tool_yaw
+from sugar_envs.registry import Variations, register_task
 from sugar_envs.shapes import CYLINDER_UPRIGHT, add_disc, add_tube, cone_mesh_file, tube_mesh_file
 
 STAND_INNER_RADIUS = 0.035
@@ -76,15 +79,14 @@ OUT_CLEARANCE = 0.02
 @register_task(
     "SugarTakeUmbrella-v0",
     keystep_limit=3,
-    variations=1,
+    variations=Variations.single(),
     instructions=("take umbrella out of umbrella stand",
                   "grasping the umbrella by its handle, lift it up and out of the stand",
                   "remove the umbrella from the stand", "retrieve the umbrella from the stand", "get the umbrella",
                   "lift the umbrella out of the stand"),
 )
 class TakeUmbrella(SugarTaskEnv):
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
+    def build_objects(self) -> None:
         builder = self.scene.create_actor_builder()
         stand_colour = sapien.render.RenderMaterial(base_color=list(STAND_COLOUR))
         add_tube(builder, STAND_INNER_RADIUS, STAND_OUTER_RADIUS, STAND_HEIGHT, segments=STAND_SEGMENTS)
@@ -114,12 +116,11 @@ class TakeUmbrella(SugarTaskEnv):
         builder.initial_pose = sapien.Pose(p=[0, 0.4, STAND_FLOOR])
         self.umbrella = builder.build(name="umbrella")
 
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
+    def place_objects(self) -> None:
         centre = np.array([self.rng.uniform(*TASK_X), self.rng.choice([-1, 1]) * self.rng.uniform(*TASK_SIDE)])
-        quat = euler2quat(0, 0, self.rng.uniform(-np.pi, np.pi))
-        self.stand.set_pose(sapien.Pose(p=[*centre, 0.0], q=quat))
-        self.umbrella.set_pose(sapien.Pose(p=[*centre, STAND_FLOOR], q=quat))
+        yaw = self.rng.uniform(-np.pi, np.pi)
+        self.stand.set_pose(yaw_pose([*centre, 0.0], yaw))
+        self.umbrella.set_pose(yaw_pose([*centre, STAND_FLOOR], yaw))
         self.umbrella.set_linear_velocity(torch.zeros(1, 3))
         self.umbrella.set_angular_velocity(torch.zeros(1, 3))
 

@@ -7,19 +7,22 @@ the number of workers, so a collection is reproducible and a re-run resumes wher
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 from tqdm import tqdm
+
+from sugar_envs.options import EnvOptions
 
 from sugar_policy.bc.demo_format import (
     DemoFile,
@@ -48,23 +51,21 @@ class CollectConfig:
     """What ``collect`` records."""
 
     tasks: tuple[str, ...]
-    """Registered task ids."""
-    demos: int
-    """Successful demonstrations wanted per task."""
-    out: Path
+    """Registered task ids, or ``all``."""
+    out: str
     """Directory of the ``<task_id>.h5`` files."""
+    demos: int = 10
+    """Successful demonstrations wanted per task."""
     variations: str = "0"
-    """``0``, ``all`` or a comma-separated list of variation ids."""
+    """``0``, ``all`` or a comma-separated list of variation ids; attempt i uses the (i mod count)-th."""
     seed: int = 0
     """First episode seed; attempt i uses seed + i."""
     workers: int = 1
     """Processes running episodes in parallel (each holds its own env)."""
-    num_points: int = 4096
-    """Points per fused cloud."""
     max_failures: int | None = None
     """Expert failures tolerated per task before giving up (default max(10, demos))."""
-    env_kwargs: dict = field(default_factory=dict)
-    """Extra keystep-env options (robot_mesh, observation fields) recorded in the file metadata."""
+    env: Annotated[EnvOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=EnvOptions)
+    """Options of the keystep envs, recorded in each file (``--num-points``, ``--robot-mesh``, ...)."""
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -75,14 +76,9 @@ class CollectConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
-
-    def env_options(self) -> dict:
-        from sugar_envs import ObservationConfig
-
-        observation = ObservationConfig.from_dict({"num_points": self.num_points,
-                                                   **self.env_kwargs.get("observation", {})})
-        options = {"observation": asdict(observation), "robot_mesh": self.env_kwargs.get("robot_mesh", "lowpoly")}
-        return json.loads(json.dumps(options))  # the form it has when read back from a file (lists, not tuples)
+        if self.env.variation != EnvOptions.variation:
+            raise ValueError("collect sets each episode's variation from --variations; leave the env's "
+                             f"default variation at {EnvOptions.variation}")
 
 
 def parse_variations(text: str, num_variations: int) -> list[int]:
@@ -111,31 +107,21 @@ def git_commit() -> str:
 _ENVS: dict = {}
 
 
-def _env(task_id: str, env_options: dict):
-    key = (task_id, repr(env_options))
+def _env(task_id: str, env_options: EnvOptions):
+    key = (task_id, env_options)
     if key not in _ENVS:
-        import gymnasium
-
-        import sugar_envs  # noqa: F401
-
-        _ENVS[key] = gymnasium.make(task_id, observation=dict(env_options["observation"]),
-                                    robot_mesh=env_options["robot_mesh"])
+        _ENVS[key] = env_options.make(task_id)
     return _ENVS[key]
 
 
-def record_episode(task_id: str, seed: int, variation: int, env_options: dict) -> Episode | None:
+def record_episode(task_id: str, seed: int, variation: int, env_options: EnvOptions) -> Episode | None:
     """Run the expert once; the recorded episode on success, None on failure."""
-    env = _env(task_id, env_options)
-    obs, info = env.reset(seed=seed, options={"variation": variation})
-    observations, actions = [obs], []
-    for action in env.unwrapped.expert_keysteps():
-        obs, _, terminated, truncated, info = env.step(action)
-        observations.append(obs)
-        actions.append(np.asarray(action, np.float32))
-        if terminated or truncated:
-            break
-    if not info["success"]:
+    from sugar_envs.rollout import run_expert
+
+    rollout = run_expert(_env(task_id, env_options), seed, variation)
+    if not rollout.success:
         return None
+    info, observations, actions = rollout.info, rollout.observations, rollout.actions
     return Episode(
         seed=seed, variation=variation, instruction=info["instruction"], instruction_index=0,
         instructions=tuple(info["instructions"]),
@@ -147,7 +133,7 @@ def record_episode(task_id: str, seed: int, variation: int, env_options: dict) -
     )
 
 
-def _attempt(task_id: str, seed: int, variation: int, env_options: dict, out: str, metadata: dict):
+def _attempt(task_id: str, seed: int, variation: int, env_options: EnvOptions, out: str, metadata: dict):
     """Worker job: record one episode and write its part file; returns (seed, succeeded, seconds)."""
     _env(task_id, env_options)  # env creation is not part of the time per demo
     start = time.perf_counter()
@@ -193,7 +179,7 @@ def collect_task(config: CollectConfig, task_id: str, executor: ProcessPoolExecu
 
     spec = get_task(task_id)
     variations = parse_variations(config.variations, spec.num_variations)
-    env_options = config.env_options()
+    env_options = config.env
     metadata = file_metadata(task_id, env_options, __version__, git_commit())
     max_failures = config.max_failures if config.max_failures is not None else max(10, config.demos)
     out = Path(config.out)

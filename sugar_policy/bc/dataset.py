@@ -18,6 +18,8 @@ key               shape       meaning
 ``centre_idx``    (G,)        with ``grouping=(G, S)``: FPS centres of ``points`` (computed in the loader)
 ``group_idx``     (G, S)      with ``grouping``: kNN members of each centre
 ================  ==========  =========================================================================
+
+``PolicyBatch.collate`` batches samples into the model's input.
 """
 
 from __future__ import annotations
@@ -30,55 +32,25 @@ import torch
 from torch.utils.data import Dataset
 from transforms3d.quaternions import qmult
 
+from sugar_envs.geometry import rotation_z, yaw_quat
+from sugar_envs.options import EnvOptions
 from sugar_policy.bc.demo_format import DemoFile, Episode, demo_path
-from sugar_policy.model.grouping import group_cloud
-
-
-def normalise_cloud(xyz: np.ndarray, rgb01: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """SUGAR's normalisation of a (N, 3) cloud with rgb in [0, 1] -> ((N, 6) points, centre, radius)."""
-    centre = xyz.mean(axis=0)
-    radius = float(np.linalg.norm(xyz - centre, axis=1).max())
-    if radius <= 0:
-        raise ValueError("cannot normalise a cloud whose points all coincide")
-    points = np.concatenate([(xyz - centre) / radius, rgb01 * 2 - 1], axis=1).astype(np.float32)
-    return points, centre.astype(np.float32), radius
-
-
-def yaw_quaternion(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
+from sugar_policy.model.processor import prepare_cloud
 
 
 def rotate_sample_about_z(points: np.ndarray, centre: np.ndarray, actions: list[np.ndarray], angle: float):
     """Rotate a normalised cloud (N, 6) and world-frame keystep actions (8,) by ``angle`` about the vertical
     axis through the cloud centre: the whole scene, robot included, turns rigidly."""
-    c, s = np.cos(angle), np.sin(angle)
-    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32)
+    rotation = rotation_z(angle).astype(np.float32)
     points = points.copy()
     points[:, :3] = points[:, :3] @ rotation.T
     turned = []
     for action in actions:
         action = action.astype(np.float32).copy()
         action[:3] = rotation @ (action[:3] - centre) + centre
-        action[3:7] = qmult(yaw_quaternion(angle), action[3:7])
+        action[3:7] = qmult(yaw_quat(angle), action[3:7])
         turned.append(action)
     return points, turned
-
-
-def resample_indices(count: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
-    return rng.choice(count, size=num_points, replace=count < num_points)
-
-
-def prepare_cloud(xyz: np.ndarray, rgb01: np.ndarray, num_points: int, rng: np.random.Generator,
-                  grouping: tuple[int, int] | None = None) -> dict:
-    """Model input from an env cloud, shared by training and evaluation: normalised, re-sampled, grouped."""
-    points, centre, radius = normalise_cloud(xyz, rgb01)
-    points = points[resample_indices(len(points), num_points, rng)]
-    sample = {"points": torch.from_numpy(points), "centre": torch.from_numpy(centre),
-              "radius": torch.tensor(radius, dtype=torch.float32)}
-    if grouping is not None:
-        centres, members = group_cloud(points[:, :3], *grouping)
-        sample["centre_idx"], sample["group_idx"] = torch.from_numpy(centres), torch.from_numpy(members)
-    return sample
 
 
 @dataclass(frozen=True)
@@ -91,7 +63,8 @@ class KeystepDataset(Dataset):
     """Keystep samples of the given tasks from a demo directory (``<task_id>.h5`` files)."""
 
     def __init__(self, directory: str | Path, tasks: list[str] | tuple[str, ...], num_points: int = 4096,
-                 train: bool = True, seed: int = 0, max_demos: int | None = None, env_options: dict | None = None,
+                 train: bool = True, seed: int = 0, max_demos: int | None = None,
+                 env_options: EnvOptions | None = None,
                  grouping: tuple[int, int] | None = None, yaw_augmentation: float = 0.0):
         """
         Args:
@@ -162,22 +135,3 @@ class KeystepDataset(Dataset):
             "instruction": instruction,
             "task": self.tasks[self.episode_task[item.episode]],
         }
-
-
-def forward_batch(model, batch: dict, text: torch.Tensor, padding: torch.Tensor, device: torch.device):
-    """Run the policy (or its DDP wrapper) on a collated batch; returns (output, target (B, 8)) on ``device``."""
-    t = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
-    output = model(t["points"], t["prev_action"], t["centre"], t["radius"], t["step"], text, padding,
-                   t["centre_idx"], t["group_idx"])
-    return output, t["target"]
-
-
-def collate_keysteps(samples: list[dict]) -> dict:
-    """Batch samples: tensors stacked to (B, ...), strings as lists."""
-    if not samples:
-        raise ValueError("cannot collate an empty batch")
-    batch = {}
-    for key, value in samples[0].items():
-        values = [s[key] for s in samples]
-        batch[key] = torch.stack(values) if isinstance(value, torch.Tensor) else values
-    return batch

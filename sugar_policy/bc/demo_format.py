@@ -1,7 +1,8 @@
 """The demonstration format: one HDF5 file per task, ``<task_id>.h5`` (no simulator import here).
 
 File attributes: ``format`` (``FORMAT_NAME``), ``format_version``, ``task_id``, ``task_version``, ``env_options``
-(JSON of the keystep env's observation options and robot mesh), ``package_version``, ``git_commit``,
+(JSON of the keystep env's ``EnvOptions``; files whose JSON lacks newer fields read them as their defaults),
+``package_version``, ``git_commit``,
 ``created`` (UTC ISO time). One group per episode under ``episodes/``, named ``seed_<seed>``:
 
 ==================  ==================  ========  =========================================================
@@ -34,6 +35,8 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+from sugar_envs.options import EnvOptions
 
 FORMAT_NAME = "sugar-bench-demos"
 FORMAT_VERSION = 1
@@ -88,10 +91,11 @@ def parts_dir(directory: str | Path, task_id: str) -> Path:
     return Path(directory) / f".{task_id}.parts"
 
 
-def file_metadata(task_id: str, env_options: dict, package_version: str, git_commit: str) -> dict:
+def file_metadata(task_id: str, env_options: EnvOptions, package_version: str, git_commit: str) -> dict:
     return {
         "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "task_id": task_id,
-        "task_version": int(task_id.rsplit("-v", 1)[1]), "env_options": json.dumps(env_options, sort_keys=True),
+        "task_version": int(task_id.rsplit("-v", 1)[1]),
+        "env_options": json.dumps(env_options.to_dict(), sort_keys=True),
         "package_version": package_version, "git_commit": git_commit,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
@@ -150,7 +154,7 @@ def write_part(directory: str | Path, task_id: str, metadata: dict, episode: Epi
 class DemoFile:
     """Read access to a demo file, checked on open: ``DemoFile(path, task_id=..., env_options=...)``."""
 
-    def __init__(self, path: str | Path, task_id: str | None = None, env_options: dict | None = None):
+    def __init__(self, path: str | Path, task_id: str | None = None, env_options: EnvOptions | None = None):
         self.path = Path(path)
         if not self.path.exists():
             raise FileNotFoundError(f"no demo file {self.path}")
@@ -168,7 +172,7 @@ class DemoFile:
                 raise
             raise DemoFormatError(f"{self.path}: corrupt demo file: {error}") from error
 
-    def _check_metadata(self, task_id: str | None, env_options: dict | None) -> dict:
+    def _check_metadata(self, task_id: str | None, env_options: EnvOptions | None) -> dict:
         attrs = self._handle.attrs
         missing = [key for key in FILE_ATTRS if key not in attrs]
         if missing or attrs.get("format") != FORMAT_NAME:
@@ -177,13 +181,16 @@ class DemoFile:
             raise DemoFormatError(f"{self.path} has format version {attrs['format_version']}, this code reads "
                                   f"{FORMAT_VERSION}")
         metadata = {key: attrs[key] for key in FILE_ATTRS}
-        metadata["env_options"] = json.loads(metadata["env_options"])
+        try:
+            self.env_options = EnvOptions.from_dict(json.loads(metadata["env_options"]))
+        except (ValueError, TypeError) as error:
+            raise DemoFormatError(f"{self.path}: unreadable env options: {error}") from error
+        metadata["env_options"] = self.env_options.to_dict()
         if task_id is not None and metadata["task_id"] != task_id:
             raise DemoFormatError(f"{self.path} holds demos of {metadata['task_id']}, not {task_id}")
-        if env_options is not None and metadata["env_options"] != env_options:
-            diff = {k: (metadata["env_options"].get(k), env_options.get(k))
-                    for k in set(env_options) | set(metadata["env_options"])
-                    if metadata["env_options"].get(k) != env_options.get(k)}
+        if env_options is not None and self.env_options != env_options:
+            recorded, asked = self.env_options.to_dict(), env_options.to_dict()
+            diff = {k: (recorded[k], asked[k]) for k in recorded if recorded[k] != asked[k]}
             raise DemoFormatError(f"{self.path} was recorded with other env options (file, asked): {diff}")
         return metadata
 
@@ -224,17 +231,18 @@ def consolidate(directory: str | Path, task_id: str, metadata: dict, keep_seeds:
     final = demo_path(directory, task_id)
     sources: list[Path] = ([final] if final.exists() else []) + pending_parts(directory, task_id)
     tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
+    options = EnvOptions.from_dict(json.loads(metadata["env_options"]))
     count = 0
     try:
         with h5py.File(tmp, "w") as out:
             attrs = dict(metadata)
             if final.exists():  # keep the original creation record of an extended file
-                with DemoFile(final, task_id=task_id, env_options=json.loads(metadata["env_options"])) as old:
+                with DemoFile(final, task_id=task_id, env_options=options) as old:
                     attrs["created"] = old.metadata["created"]
             out.attrs.update(attrs)
             episodes = out.create_group("episodes")
             for source in sources:
-                with DemoFile(source, task_id=task_id, env_options=json.loads(metadata["env_options"])) as demo:
+                with DemoFile(source, task_id=task_id, env_options=options) as demo:
                     for seed in demo.seeds:
                         name = f"seed_{seed}"
                         if name in episodes or (keep_seeds is not None and seed not in keep_seeds):

@@ -1,4 +1,4 @@
-"""Closed-loop evaluation of a trained policy (``sugar-bc eval``), TASKS.md's protocol.
+"""Closed-loop evaluation of a trained policy (``sugar-bc eval``), the protocol of ``docs/tasks.md``.
 
 Episode i of a task uses seed ``seed + i`` (new scenes, not stored demos) and the task's keystep limit; the
 env retries each keystep like SUGAR's evaluator. Writes ``<out>/<task_id>.json`` per task (success rate with a
@@ -12,14 +12,35 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from sugar_policy.bc.dataset import prepare_cloud
-from sugar_policy.bc.train import LAST_CHECKPOINT, TrainConfig, load_run_config, resolve_device
 from sugar_policy.files import write_json_atomic
-from sugar_policy.model.config import ModelConfig
 from sugar_policy.model.policy import SugarPolicy
-from sugar_policy.model.text import build_text_encoder
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """``sugar-bc eval``: closed-loop episodes of a trained policy on new scenes."""
+
+    checkpoint: str
+    """Run directory, checkpoint directory or saved policy."""
+    tasks: tuple[str, ...] | None = None
+    """Tasks to evaluate (or ``all``); default: the tasks the policy was trained on."""
+    episodes: int = 25
+    """Episodes per task."""
+    seed: int = 200
+    """Episode i uses seed + i (the protocol's test scenes start at 200)."""
+    variations: str = "0"
+    """``0``, ``all`` or a list like ``0,3,5``; episode i uses the (i mod count)-th."""
+    record: int = 0
+    """Write a picture strip of the camera views after each keystep of the first N episodes."""
+    out: str | None = None
+    """Directory of the per-task JSON (default: RUN/eval next to the checkpoint's run)."""
+    device: str = "auto"
+    """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.record < 0:
+            raise ValueError(f"episodes must be >= 1 and record >= 0, got {self.episodes}, {self.record}")
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
@@ -32,70 +53,19 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-@dataclass
-class LoadedPolicy:
-    model: SugarPolicy
-    model_config: ModelConfig
-    text_encoder: object
-    env_options: dict
-    checkpoint: Path
-    step: int
-    device: torch.device
-    run_dir: Path
-    train_config: TrainConfig
-
-    @torch.no_grad()
-    def act(self, obs: dict, rng: np.random.Generator) -> np.ndarray:
-        """The next keystep (8,) for one keystep-env observation."""
-        cloud = prepare_cloud(obs["pointcloud"][:, :3], obs["pointcloud"][:, 3:], self.model_config.num_points, rng,
-                              (self.model_config.num_groups, self.model_config.group_size))
-        text, padding = self.text_encoder.encode([obs["instruction"]], self.device)
-        prev = np.concatenate([obs["gripper_pose"], obs["gripper_open"]]).astype(np.float32)
-        batch = {k: v[None].to(self.device) for k, v in cloud.items()}
-        step = torch.tensor([min(int(obs["keystep"][0]), self.model_config.max_steps - 1)], device=self.device)
-        output = self.model(batch["points"], torch.from_numpy(prev)[None].to(self.device), batch["centre"],
-                            batch["radius"], step, text, padding, batch["centre_idx"], batch["group_idx"])
-        return output.action()[0].cpu().numpy()
-
-
-def load_policy(checkpoint: str | Path, device: str = "auto") -> LoadedPolicy:
-    """A run directory (its last checkpoint) or a checkpoint file inside one."""
-    path = Path(checkpoint)
-    ckpt = path / "checkpoints" / LAST_CHECKPOINT if path.is_dir() else path
-    run_dir = path if path.is_dir() else ckpt.parent.parent
-    if not ckpt.exists():
-        raise FileNotFoundError(f"no checkpoint at {ckpt}")
-    train_config, model_config, env_options = load_run_config(run_dir)
-    torch_device = resolve_device(device)
-    state = torch.load(ckpt, map_location="cpu", weights_only=True)
-    if ModelConfig.from_dict(state["model_config"]) != model_config:
-        raise ValueError(f"{ckpt} was saved with another model config than {run_dir / 'config.json'}")
-    model = SugarPolicy(model_config)
-    model.load_state_dict(state["model"])
-    text = build_text_encoder(train_config.text_backend, train_config.text_checkpoint, train_config.text_model_name,
-                              train_config.text_feature_dim)
-    return LoadedPolicy(model.to(torch_device).eval(), model_config, text, env_options, ckpt, state["step"],
-                        torch_device, run_dir, train_config)
-
-
-def evaluate_task(policy: LoadedPolicy, task_id: str, episodes: int, seed: int, variations: list[int],
+def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, variations: list[int],
                   record: int = 0, out: Path | None = None, commit: str = "unknown") -> dict:
-    import gymnasium
-
-    import sugar_envs  # noqa: F401
-
-    env = gymnasium.make(task_id, observation=dict(policy.env_options["observation"]),
-                         robot_mesh=policy.env_options["robot_mesh"],
-                         render_mode="rgb_array" if record else None)
+    """Run ``episodes`` closed-loop episodes of ``task_id`` in the env options the policy was trained with."""
+    env = policy.env_options.make(task_id, render_mode="rgb_array" if record else None)
     results = []
     for i in range(episodes):
         episode_seed, variation = seed + i, variations[i % len(variations)]
         obs, info = env.reset(seed=episode_seed, options={"variation": variation})
-        rng = np.random.default_rng([episode_seed, 7])
+        policy.reset(seed=episode_seed)
         frames = [env.render()] if i < record else []
         done = False
         while not done:
-            obs, _, terminated, truncated, info = env.step(policy.act(obs, rng))
+            obs, _, terminated, truncated, info = env.step(policy.select_action(obs))
             done = terminated or truncated
             if i < record:
                 frames.append(env.render())
@@ -110,7 +80,7 @@ def evaluate_task(policy: LoadedPolicy, task_id: str, episodes: int, seed: int, 
     low, high = wilson_interval(successes, episodes)
     report = {"task": task_id, "success_rate": successes / episodes, "ci95": [low, high], "successes": successes,
               "episodes": episodes, "seeds": [r["seed"] for r in results], "variations": variations,
-              "results": results, "checkpoint": str(policy.checkpoint), "step": policy.step, "commit": commit}
+              "results": results, "checkpoint": str(policy.source), "step": policy.step, "commit": commit}
     if out is not None:
         write_json_atomic(out / f"{task_id}.json", report)
     return report

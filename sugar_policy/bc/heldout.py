@@ -8,33 +8,51 @@ which keystep of a chained task limits it, without running episodes; it does not
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps, forward_batch
-from sugar_policy.bc.evaluate import LoadedPolicy
+from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.files import write_json_atomic
+from sugar_policy.model.batch import PolicyBatch
+from sugar_policy.model.policy import SugarPolicy
 
 
-def keystep_errors(policy: LoadedPolicy, data: str | Path, task_id: str, batch_size: int = 16) -> dict:
+@dataclass(frozen=True)
+class HeldoutConfig:
+    """``sugar-bc heldout``: teacher-forced keystep errors of a trained policy on held-out demos."""
+
+    checkpoint: str
+    """Run directory, checkpoint directory or saved policy."""
+    data: str
+    """Demo directory of held-out demos (collected from other seeds than the training ones)."""
+    tasks: tuple[str, ...] | None = None
+    """Tasks to measure (or ``all``); default: the tasks the policy was trained on."""
+    out: str | None = None
+    """Directory of the per-task JSON (default: RUN/heldout next to the checkpoint's run)."""
+    device: str = "auto"
+    """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
+
+
+def keystep_errors(policy: SugarPolicy, data: str | Path, task_id: str, batch_size: int = 16) -> dict:
     """Per-keystep error summary of ``policy`` on every demo of ``task_id`` in ``data``."""
-    config = policy.model_config
+    config = policy.config
     dataset = KeystepDataset(data, [task_id], num_points=config.num_points, train=False,
                              env_options=policy.env_options, grouping=(config.num_groups, config.group_size))
+    device = next(policy.parameters()).device
     errors: dict[int, list[tuple[float, float, bool]]] = {}
-    for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collate_keysteps):
-        text, padding = policy.text_encoder.encode(batch["instruction"], policy.device)
+    for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=PolicyBatch.collate):
         with torch.no_grad():
-            out, _ = forward_batch(policy.model, batch, text, padding, policy.device)
-        action, target = out.action().cpu().numpy(), batch["target"].numpy()
+            out = policy(batch.to(device))
+        action, target = out.action().cpu().numpy(), batch.target.numpy()
         position = np.linalg.norm(action[:, :3] - target[:, :3], axis=1)
         goal = target[:, 3:7] / np.linalg.norm(target[:, 3:7], axis=1, keepdims=True)
         angle = np.degrees(2 * np.arccos(np.clip(np.abs((action[:, 3:7] * goal).sum(1)), 0, 1)))
         opened = (action[:, 7] >= 0.5) == (target[:, 7] >= 0.5)
-        for step, p, a, o in zip(batch["step"].tolist(), position, angle, opened, strict=True):
+        for step, p, a, o in zip(batch.step.tolist(), position, angle, opened, strict=True):
             errors.setdefault(step, []).append((float(p), float(a), bool(o)))
     rows = []
     for step in sorted(errors):
@@ -42,7 +60,7 @@ def keystep_errors(policy: LoadedPolicy, data: str | Path, task_id: str, batch_s
         rows.append({"keystep": step, "samples": len(p), "position_median_cm": 100 * float(np.median(p)),
                      "within_1cm": float(np.mean(p < 0.01)), "within_2cm": float(np.mean(p < 0.02)),
                      "rotation_median_deg": float(np.median(a)), "openness_accuracy": float(np.mean(o))})
-    return {"task": task_id, "data": str(data), "demos": len(dataset.episodes), "checkpoint": str(policy.checkpoint),
+    return {"task": task_id, "data": str(data), "demos": len(dataset.episodes), "checkpoint": str(policy.source),
             "step": policy.step, "keysteps": rows}
 
 

@@ -1,4 +1,5 @@
-"""Typed configuration of the SUGAR point-cloud transformer and its presets."""
+"""Typed configuration of the SUGAR policy: the point-cloud transformer (``ModelConfig``, presets) and its frozen
+text encoder (``TextConfig``)."""
 
 from __future__ import annotations
 
@@ -65,6 +66,38 @@ class ModelConfig:
         values = dict(values)
         if "pointnet_widths" in values:
             values["pointnet_widths"] = tuple(values["pointnet_widths"])
+        return cls(**values)
+
+
+TEXT_BACKENDS = ("minilm", "openclip")
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """The frozen text encoder whose per-token states the policy reads (not part of the policy's weights)."""
+
+    backend: str = "minilm"
+    """``minilm`` (all-MiniLM-L6-v2, shipped by a package, offline) or ``openclip`` (weights you supply)."""
+    checkpoint: str | None = None
+    """Weights of the text encoder: a directory for minilm (None = the shipped one), a file for openclip."""
+    model_name: str | None = None
+    """OpenCLIP model name, e.g. ``ViT-B-32`` (openclip only)."""
+    feature_dim: int | None = None
+    """OpenCLIP per-token feature size, e.g. 512 (openclip only)."""
+
+    def __post_init__(self) -> None:
+        if self.backend not in TEXT_BACKENDS:
+            raise ValueError(f"unknown text backend {self.backend!r}; choose one of {list(TEXT_BACKENDS)}")
+        if self.feature_dim is not None and self.feature_dim < 1:
+            raise ValueError(f"text feature_dim must be >= 1, got {self.feature_dim}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TextConfig:
+        """Strict: unknown keys are errors."""
+        reject_unknown_keys(cls, values, "text config")
         return cls(**values)
 
 

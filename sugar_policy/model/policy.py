@@ -1,15 +1,25 @@
-"""The SUGAR manipulation policy: prompt tokens, heatmap action head and behaviour-cloning loss."""
+"""The SUGAR manipulation policy: prompt tokens, heatmap action head and behaviour-cloning loss.
+
+``SugarPolicy`` is self-contained: it carries its model and text configs, the env options and tasks it was
+trained for, and acts on a keystep env's observation dict (``select_action``). ``save_pretrained`` /
+``from_pretrained`` write and read it as ``policy.json`` + ``model.safetensors`` (``sugar_policy.model.pretrained``).
+"""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sugar_policy.model.config import ModelConfig
+from sugar_envs.options import EnvOptions
+from sugar_policy.model.batch import PolicyBatch
+from sugar_policy.model.config import ModelConfig, TextConfig
+from sugar_policy.model.processor import observation_sample
 from sugar_policy.model.transformer import PointEncoder, PromptDecoder, init_weights
 
 HEATMAP_TEMPERATURE = 0.1
@@ -52,12 +62,32 @@ class PolicyOutput:
         return torch.cat([self.position, self.quaternion, (self.open_logit > 0).float()[:, None]], dim=1)
 
 
+ACTION_SEED_SALT = 7
+"""Mixed into the episode seed for the point re-sampling of ``select_action`` (kept from the first evaluator)."""
+
+
 class SugarPolicy(nn.Module):
     """Point encoder + prompt decoder with [act], [pact], step and instruction prompts, and the action head."""
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, text: TextConfig | None = None, env_options: EnvOptions | None = None,
+                 tasks: tuple[str, ...] = (), step: int = 0):
+        """
+        Args:
+            config: sizes of the network.
+            text: the frozen text encoder it reads (built on first use unless ``attach_text_encoder`` gave one).
+            env_options: the env options of the demos it learned from (``gymnasium.make`` them to evaluate it).
+            tasks: the tasks it was trained on.
+            step: the optimiser step its weights are from.
+        """
         super().__init__()
         self.config = config
+        self.text_config = text or TextConfig()
+        self.env_options = env_options or EnvOptions()
+        self.tasks = tuple(tasks)
+        self.step = step
+        self.source: Path | None = None
+        """Where ``from_pretrained`` read it (None for a new policy)."""
+        self._rng = np.random.default_rng()
         d = config.dim
         self.encoder = PointEncoder(config)
         self.decoder = PromptDecoder(config, self.encoder.norm)
@@ -96,13 +126,32 @@ class SugarPolicy(nn.Module):
         padding = torch.cat([torch.zeros(b, 3, dtype=torch.bool, device=text.device), text_padding], dim=1)
         return tokens, positions, padding
 
-    def forward(self, points: torch.Tensor, prev_action: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor,
-                step: torch.Tensor, text: torch.Tensor, text_padding: torch.Tensor,
-                centre_idx: torch.Tensor | None = None, group_idx: torch.Tensor | None = None) -> PolicyOutput:
-        """points (B, N, 6) normalised; prev_action (B, 8); centre (B, 3); radius (B,); step (B,);
-        text (B, L, Dt) with text_padding (B, L); optional grouping centre_idx (B, G), group_idx (B, G, S)."""
-        encoding = self.encoder(points, centre_idx, group_idx)
-        tokens, positions, padding = self.prompts(prev_action, centre, radius, step, text, text_padding)
+    # ------------------------------------------------------------------ text
+    @property
+    def text_encoder(self):
+        """The frozen text encoder (built from ``text_config`` on first use)."""
+        if self.__dict__.get("_text_encoder") is None:
+            from sugar_policy.model.text import build_text_encoder
+
+            self.attach_text_encoder(build_text_encoder(self.text_config))
+        return self.__dict__["_text_encoder"]
+
+    def attach_text_encoder(self, encoder) -> None:
+        """Use an already built text encoder (its weights stay outside this module's state dict)."""
+        if encoder.feature_dim != self.config.text_dim:
+            raise ValueError(f"text encoder gives {encoder.feature_dim}-d tokens, the model reads "
+                             f"{self.config.text_dim}")
+        self.__dict__["_text_encoder"] = encoder  # not a submodule: frozen, shipped by its own package
+
+    # ------------------------------------------------------------------ model
+    def forward(self, batch: PolicyBatch) -> PolicyOutput:
+        """The next keystep of each of the B observations of ``batch`` (points (B, N, 6), see ``PolicyBatch``)."""
+        text, text_padding = batch.text, batch.text_padding
+        if text is None:
+            text, text_padding = self.text_encoder.encode(batch.instruction, batch.points.device)
+        encoding = self.encoder(batch.points, batch.centre_idx, batch.group_idx)
+        tokens, positions, padding = self.prompts(batch.prev_action, batch.centre, batch.radius, batch.step, text,
+                                                  text_padding)
         act = self.decoder(tokens, positions, encoding, padding)[:, 0]  # B d
         features = encoding.features  # B G d
         similarity = F.cosine_similarity(features, act[:, None], dim=-1) / HEATMAP_TEMPERATURE
@@ -111,9 +160,40 @@ class SugarPolicy(nn.Module):
         pooled = (heatmap[..., None] * features).sum(1)  # B d
         out = self.head(torch.cat([act, pooled], dim=1))  # B 8
         quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, 5:8]
-        position = (anchor + offset) * radius[:, None] + centre
+        position = (anchor + offset) * batch.radius[:, None] + batch.centre
         return PolicyOutput(position=position, quaternion=quaternion, open_logit=open_logit, heatmap=heatmap,
                             offset=offset)
+
+    # ------------------------------------------------------------------ acting
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: seeds the point re-sampling of ``select_action`` (pass the env's reset seed to
+        repeat an evaluation exactly)."""
+        self._rng = np.random.default_rng(None if seed is None else [seed, ACTION_SEED_SALT])
+
+    @torch.no_grad()
+    def select_action(self, obs: dict) -> np.ndarray:
+        """The next keystep action (8,) float32 for one keystep env observation dict, as ``env.step`` takes it."""
+        device = next(self.parameters()).device
+        batch = PolicyBatch.collate([observation_sample(obs, self.config, self._rng)]).to(device)
+        was_training = self.training
+        self.eval()
+        action = self(batch).action()[0].cpu().numpy()
+        self.train(was_training)
+        return action
+
+    # ------------------------------------------------------------------ files
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``policy.json`` (configs, env options, tasks, step) and ``model.safetensors`` into ``directory``."""
+        from sugar_policy.model.pretrained import save_policy
+
+        return save_policy(self, directory)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> SugarPolicy:
+        """A saved policy directory, a checkpoint directory, or a training run (its latest checkpoint)."""
+        from sugar_policy.model.pretrained import load_policy
+
+        return load_policy(path, device)
 
 
 @dataclass

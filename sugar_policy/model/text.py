@@ -13,6 +13,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from sugar_policy.model.config import TextConfig
+
 
 class TextEncoderError(RuntimeError):
     """The chosen text backend, or its weights, is not available."""
@@ -107,13 +109,11 @@ class OpenCLIPTextEncoder(CachedTextEncoder):
         return states
 
 
-def build_text_encoder(backend: str = "minilm", checkpoint: str | None = None, model_name: str | None = None,
-                       feature_dim: int | None = None) -> CachedTextEncoder:
-    """The text encoder named by ``backend`` (``minilm`` or ``openclip``)."""
-    if backend == "minilm":
-        return MiniLMTextEncoder(checkpoint)
-    if backend == "openclip":
-        if model_name is None or feature_dim is None:
-            raise TextEncoderError("openclip needs model_name (e.g. ViT-B-32) and feature_dim (e.g. 512)")
-        return OpenCLIPTextEncoder(model_name, checkpoint, feature_dim)
-    raise TextEncoderError(f"unknown text backend {backend!r}; choose 'minilm' or 'openclip'")
+def build_text_encoder(config: TextConfig | None = None) -> CachedTextEncoder:
+    """The text encoder ``config`` names (default: the shipped MiniLM)."""
+    config = config or TextConfig()
+    if config.backend == "minilm":
+        return MiniLMTextEncoder(config.checkpoint)
+    if config.model_name is None or config.feature_dim is None:
+        raise TextEncoderError("openclip needs model_name (e.g. ViT-B-32) and feature_dim (e.g. 512)")
+    return OpenCLIPTextEncoder(config.model_name, config.checkpoint, config.feature_dim)

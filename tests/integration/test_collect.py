@@ -6,15 +6,17 @@ import subprocess
 import sys
 import time
 
-import gymnasium
 import numpy as np
 import pytest
 
-from sugar_policy.bc import collect as collect_module
-from sugar_policy.bc.collect import CollectConfig, collect
-from sugar_policy.bc.dataset import KeystepDataset
-from sugar_policy.bc.demo_format import DemoFile, WriterLock, demo_path, pending_parts
-from sugar_policy.cli import main as sugar_bc
+pytest.importorskip("mani_skill")
+
+from sugar_envs.options import EnvOptions  # noqa: E402
+from sugar_policy.bc import collect as collect_module  # noqa: E402
+from sugar_policy.bc.collect import CollectConfig, collect  # noqa: E402
+from sugar_policy.bc.dataset import KeystepDataset  # noqa: E402
+from sugar_policy.bc.demo_format import DemoFile, WriterLock, demo_path, pending_parts  # noqa: E402
+from sugar_policy.cli import main as sugar_bc  # noqa: E402
 
 pytestmark = pytest.mark.sim
 REACH, PICK = "SugarReachTarget-v0", "SugarPickLift-v0"
@@ -32,7 +34,7 @@ def test_round_trip_env_to_file_to_dataset(tmp_path):
         episode = demo.episode(1)
     assert episode.variation == 3 and episode.num_keysteps == 4 and episode.xyz.shape == (5, 4096, 3)
     assert "green" in episode.instruction  # variation 3 = green
-    env = gymnasium.make(PICK)
+    env = EnvOptions().make(PICK)
     env.reset(seed=1, options={"variation": 3})
     expert = np.stack(env.unwrapped.expert_keysteps())
     env.close()
@@ -45,12 +47,12 @@ def test_round_trip_env_to_file_to_dataset(tmp_path):
 
 
 def test_rerun_resumes_and_skips_what_is_there(tmp_path):
-    config = CollectConfig(tasks=(REACH,), demos=2, out=tmp_path)
+    config = CollectConfig(tasks=(REACH,), demos=2, out=str(tmp_path))
     first = collect(config)[0]
     assert first.new_demos == 2 and seeds_in(tmp_path, REACH) == [0, 1]
-    again = collect(CollectConfig(tasks=(REACH,), demos=3, out=tmp_path))[0]
+    again = collect(CollectConfig(tasks=(REACH,), demos=3, out=str(tmp_path)))[0]
     assert again.new_demos == 1 and again.demos == 3 and seeds_in(tmp_path, REACH) == [0, 1, 2]
-    nothing = collect(CollectConfig(tasks=(REACH,), demos=2, out=tmp_path))[0]
+    nothing = collect(CollectConfig(tasks=(REACH,), demos=2, out=str(tmp_path)))[0]
     assert nothing.new_demos == 0 and seeds_in(tmp_path, REACH) == [0, 1, 2]  # never deletes demos
 
 
@@ -59,16 +61,16 @@ def test_failed_expert_episodes_are_skipped_and_counted(tmp_path, monkeypatch):
     monkeypatch.setattr(collect_module, "record_episode",
                         lambda task, seed, variation, options: None if seed in (1, 2) else real(task, seed, variation,
                                                                                                options))
-    report = collect(CollectConfig(tasks=(REACH,), demos=2, out=tmp_path))[0]
+    report = collect(CollectConfig(tasks=(REACH,), demos=2, out=str(tmp_path)))[0]
     assert report.expert_failures == 2 and seeds_in(tmp_path, REACH) == [0, 3]
     with pytest.raises(RuntimeError, match="expert failed 2 times"):
-        collect(CollectConfig(tasks=(REACH,), demos=4, out=tmp_path / "b", max_failures=1))
+        collect(CollectConfig(tasks=(REACH,), demos=4, out=str(tmp_path / "b"), max_failures=1))
     assert seeds_in(tmp_path / "b", REACH) == [0, 3]  # what was finished is kept
 
 
 def test_two_workers_record_the_same_demos_as_one(tmp_path):
-    one = collect(CollectConfig(tasks=(REACH,), demos=3, out=tmp_path / "one"))[0]
-    two = collect(CollectConfig(tasks=(REACH,), demos=3, out=tmp_path / "two", workers=2))[0]
+    one = collect(CollectConfig(tasks=(REACH,), demos=3, out=str(tmp_path / "one")))[0]
+    two = collect(CollectConfig(tasks=(REACH,), demos=3, out=str(tmp_path / "two"), workers=2))[0]
     assert one.demos == two.demos == 3
     with DemoFile(demo_path(tmp_path / "one", REACH)) as a, DemoFile(demo_path(tmp_path / "two", REACH)) as b:
         assert a.seeds == b.seeds
@@ -101,6 +103,6 @@ def test_interrupted_run_keeps_every_finished_episode(tmp_path, how):
             DemoFile(part).close()  # every finished part is a readable file
     assert len(finished) >= 3 and finished == list(range(len(finished)))
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".h5") and "tmp" in p]
-    report = collect(CollectConfig(tasks=(REACH,), demos=len(finished) + 2, out=tmp_path))[0]
+    report = collect(CollectConfig(tasks=(REACH,), demos=len(finished) + 2, out=str(tmp_path)))[0]
     assert report.new_demos == 2 and seeds_in(tmp_path, REACH) == list(range(len(finished) + 2))
     assert pending_parts(tmp_path, REACH) == []

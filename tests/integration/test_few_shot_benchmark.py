@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+pytest.importorskip("mani_skill")
 pytestmark = pytest.mark.sim
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -31,7 +32,7 @@ def test_runs_are_trained_evaluated_and_summarised(tmp_path):
     assert json.loads((tmp_path / "draw_50" / "train_1" / "eval" / "SugarReachTarget-v0.json").read_text())[
         "seeds"] == [200, 201]
     configs = [json.loads((tmp_path / "draw_0" / f"train_{t}" / "run" / "config.json").read_text()) for t in (0, 1)]
-    assert [c["train"]["seed"] for c in configs] == [0, 1]
+    assert [c["train"]["trainer"]["seed"] for c in configs] == [0, 1]
     assert configs[0]["train"]["data"] == configs[1]["train"]["data"]  # one demo draw, two training seeds
     first_report = (tmp_path / "draw_0" / "train_0" / "train_report.json").read_text()
     run_benchmark(tmp_path, ["0"], ["0"])  # finished: nothing retrained

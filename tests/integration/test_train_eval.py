@@ -7,11 +7,15 @@ import sys
 import pytest
 import torch
 
-from sugar_policy.bc.collect import CollectConfig, collect
-from sugar_policy.bc.train import TrainConfig, load_matching_parameters, load_run_config, train
-from sugar_policy.cli import main as sugar_bc
-from sugar_policy.model.config import PRESETS
-from sugar_policy.model.policy import SugarPolicy
+pytest.importorskip("mani_skill")
+
+from sugar_policy.bc.collect import CollectConfig, collect  # noqa: E402
+from sugar_policy.bc.train import TrainConfig, load_run_config, train  # noqa: E402
+from sugar_policy.cli import main as sugar_bc  # noqa: E402
+from sugar_policy.model.config import PRESETS  # noqa: E402
+from sugar_policy.model.policy import SugarPolicy  # noqa: E402
+from sugar_policy.model.pretrained import RunLayout, load_matching_parameters  # noqa: E402
+from sugar_policy.trainer import OptimConfig, TrainerConfig  # noqa: E402
 
 pytestmark = pytest.mark.sim
 TASK = "SugarReachTarget-v0"
@@ -20,55 +24,83 @@ TASK = "SugarReachTarget-v0"
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     directory = tmp_path_factory.mktemp("demos")
-    collect(CollectConfig(tasks=(TASK,), demos=3, out=directory))
+    collect(CollectConfig(tasks=(TASK,), demos=3, out=str(directory)))
     return directory
 
 
-def config(demos, out, **overrides):
-    values = dict(tasks=(TASK,), out=str(out), demos=3, steps=6, batch_size=2, data=str(demos), warmup_steps=2,
-                  log_every=2, save_every=3, seed=0)
-    values.update(overrides)
-    return TrainConfig(**values)
+def config(demos, out, steps=6, lr=OptimConfig.lr, **overrides):
+    trainer = TrainerConfig(steps=steps, batch_size=2, log_every=2, save_every=3, seed=0,
+                            optim=OptimConfig(lr=lr, warmup_steps=2))
+    return TrainConfig(**{"tasks": (TASK,), "out": str(out), "demos": 3, "data": str(demos), "trainer": trainer,
+                          **overrides})
+
+
+def weights(run) -> dict:
+    return SugarPolicy.from_pretrained(run).state_dict()
 
 
 def test_train_writes_config_checkpoints_and_logs_and_resumes(demos, tmp_path):
     run = tmp_path / "run"
     train(config(demos, run))
     train_config, model_config, env_options = load_run_config(run)
-    assert train_config.steps == 6 and model_config == PRESETS["cpu"] and env_options["robot_mesh"] == "lowpoly"
-    assert sorted(p.name for p in (run / "checkpoints").glob("*.pt")) == ["last.pt", "step_0000003.pt",
-                                                                          "step_0000006.pt"]
+    assert train_config.trainer.steps == 6 and model_config == PRESETS["cpu"] and env_options.robot_mesh == "lowpoly"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest", "step_0000003", "step_0000006"]
+    assert RunLayout(run).latest() == run / "checkpoints" / "step_0000006"
+    assert sorted(p.name for p in (run / "checkpoints" / "step_0000006").iterdir()) == [
+        "model.safetensors", "policy.json", "trainer_state.pt"]
     rows = (run / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("step,total") and [r.split(",")[0] for r in rows[1:]] == ["2", "4", "6"]
     assert list((run / "tb").iterdir())
     with pytest.raises(FileExistsError, match="already holds a run"):
         train(config(demos, run))
-    with pytest.raises(ValueError, match="differs"):
+    with pytest.raises(ValueError, match=r"differs.*trainer\.optim\.lr"):
         train(config(demos, run, lr=1e-3, steps=8), resume=True)
     train(config(demos, run, steps=8), resume=True)
-    assert torch.load(run / "checkpoints" / "last.pt", weights_only=True)["step"] == 8
+    assert SugarPolicy.from_pretrained(run).step == 8
     assert (run / "metrics.csv").read_text().splitlines()[-1].split(",")[0] == "8"
+
+
+def test_resuming_gives_the_weights_of_an_uninterrupted_run(demos, tmp_path):
+    train(config(demos, tmp_path / "whole", steps=6))
+    train(config(demos, tmp_path / "parts", steps=3))
+    train(config(demos, tmp_path / "parts", steps=6), resume=True)
+    whole, parts = weights(tmp_path / "whole"), weights(tmp_path / "parts")
+    assert all(torch.equal(whole[k], parts[k]) for k in whole)
 
 
 def test_same_seed_gives_the_same_weights(demos, tmp_path):
     states = []
     for name in ("a", "b"):
         train(config(demos, tmp_path / name, steps=4))
-        states.append(torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=True)["model"])
+        states.append(weights(tmp_path / name))
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
 
 
 def test_init_loads_parameters_by_name_and_shape(demos, tmp_path):
     train(config(demos, tmp_path / "source", steps=2))
     model = SugarPolicy(PRESETS["cpu"])
-    report = load_matching_parameters(model, tmp_path / "source" / "checkpoints" / "last.pt")
+    report = load_matching_parameters(model, tmp_path / "source")
     assert report["shape_mismatch"] == [] and report["not_in_checkpoint"] == []
     other = SugarPolicy(PRESETS["cpu"].__class__(**{**PRESETS["cpu"].to_dict(), "pointnet_widths": (32, 64, 96)}))
-    report = load_matching_parameters(other, tmp_path / "source" / "checkpoints" / "last.pt")
+    report = load_matching_parameters(other, tmp_path / "source")
     assert "encoder.tokenizer.local_part.weight" in report["shape_mismatch"]
     assert "encoder.blocks.0.attn.q.weight" in report["loaded"]
-    train(config(demos, tmp_path / "init", steps=2, init=str(tmp_path / "source" / "checkpoints" / "last.pt")))
+    train(config(demos, tmp_path / "init", steps=2, init=str(tmp_path / "source")))
     assert json.loads((tmp_path / "init" / "init_report.json").read_text())["shape_mismatch"] == []
+
+
+def test_a_trained_policy_runs_in_a_plain_gymnasium_loop(demos, tmp_path):
+    train(config(demos, tmp_path / "run", steps=2))
+    policy = SugarPolicy.from_pretrained(tmp_path / "run")
+    env = policy.env_options.make(TASK)
+    obs, info = env.reset(seed=300)
+    policy.reset(seed=300)
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(policy.select_action(obs))
+        done = terminated or truncated
+    env.close()
+    assert obs["keystep"][0] == 1 and isinstance(info["success"], bool) and reward == float(info["success"])
 
 
 def test_eval_writes_per_task_json_and_a_picture(demos, tmp_path, capsys):

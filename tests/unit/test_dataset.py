@@ -3,7 +3,9 @@ import pytest
 import torch
 from transforms3d.quaternions import quat2mat
 
-from sugar_policy.bc.dataset import KeystepDataset, collate_keysteps, normalise_cloud, rotate_sample_about_z
+from sugar_policy.bc.dataset import KeystepDataset, rotate_sample_about_z
+from sugar_policy.model.batch import PolicyBatch
+from sugar_policy.model.processor import normalise_cloud
 from sugar_policy.bc.demo_format import consolidate, file_metadata, write_part
 from tests.unit.test_demo_format import OPTIONS, TASK, make_episode
 
@@ -61,9 +63,9 @@ def test_eval_sampling_is_fixed_and_train_sampling_changes_with_the_epoch(demo_d
 
 def test_collate_stacks_tensors_and_lists_strings(demo_dir):
     data = KeystepDataset(demo_dir, [TASK], num_points=8)
-    batch = collate_keysteps([data[i] for i in range(4)])
-    assert batch["points"].shape == (4, 8, 6) and batch["target"].shape == (4, 8)
-    assert batch["radius"].shape == (4,) and len(batch["instruction"]) == 4
+    batch = PolicyBatch.collate([data[i] for i in range(4)])
+    assert batch.points.shape == (4, 8, 6) and batch.target.shape == (4, 8)
+    assert batch.radius.shape == (4,) and len(batch.instruction) == 4 and batch.task == [TASK] * 4
 
 
 def test_missing_files_and_too_few_demos_raise(demo_dir):

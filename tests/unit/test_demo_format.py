@@ -4,6 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
+from sugar_envs.observation import ObservationConfig
+from sugar_envs.options import EnvOptions
 from sugar_policy.bc.demo_format import (
     DemoFile,
     DemoFormatError,
@@ -17,7 +19,7 @@ from sugar_policy.bc.demo_format import (
 )
 
 TASK = "SugarPickLift-v0"
-OPTIONS = {"observation": {"num_points": 16}, "robot_mesh": "lowpoly"}
+OPTIONS = EnvOptions(observation=ObservationConfig(num_points=16))
 
 
 def make_episode(seed: int, steps: int = 3, n: int = 16) -> Episode:
@@ -86,7 +88,7 @@ def test_other_formats_tasks_and_options_are_refused(tmp_path):
     with pytest.raises(DemoFormatError, match="not SugarReachTarget-v0"):
         DemoFile(demo_path(tmp_path, TASK), task_id="SugarReachTarget-v0")
     with pytest.raises(DemoFormatError, match="other env options"):
-        DemoFile(demo_path(tmp_path, TASK), env_options={**OPTIONS, "robot_mesh": "full"})
+        DemoFile(demo_path(tmp_path, TASK), env_options=OPTIONS.replace(robot_mesh="full"))
     with h5py.File(demo_path(tmp_path, TASK), "a") as f:
         f.attrs["format_version"] = 99
     with pytest.raises(DemoFormatError, match="format version 99"):
@@ -112,7 +114,15 @@ def test_a_second_writer_is_refused(tmp_path):
 
 def test_metadata_records_the_env_options_as_json():
     meta = metadata()
-    assert json.loads(meta["env_options"]) == OPTIONS and meta["task_version"] == 0
+    assert EnvOptions.from_dict(json.loads(meta["env_options"])) == OPTIONS and meta["task_version"] == 0
+
+
+def test_a_file_of_the_earlier_env_options_json_reads_as_the_same_options(tmp_path):
+    earlier = json.dumps({"observation": {"num_points": 16}, "robot_mesh": "lowpoly"}, sort_keys=True)
+    write_part(tmp_path, TASK, {**metadata(), "env_options": earlier}, make_episode(0))
+    consolidate(tmp_path, TASK, metadata())
+    with DemoFile(demo_path(tmp_path, TASK), task_id=TASK, env_options=OPTIONS) as demo:
+        assert demo.env_options == OPTIONS and demo.seeds == [0]
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the drop this test stages

@@ -1,10 +1,12 @@
 import dataclasses
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 from transforms3d.euler import quat2euler
 
+from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig
 from sugar_policy.model.grouping import (
     farthest_point_sample,
@@ -56,10 +58,10 @@ def test_knn_matches_brute_force():
 def inputs(config, batch=2, text_tokens=5, seed=0):
     g = torch.Generator().manual_seed(seed)
     points = torch.rand(batch, config.num_points, 6, generator=g) * 2 - 1
-    return dict(points=points, prev_action=torch.randn(batch, 8, generator=g), centre=torch.zeros(batch, 3),
-                radius=torch.ones(batch), step=torch.tensor([0, 3][:batch]),
-                text=torch.randn(batch, text_tokens, config.text_dim, generator=g),
-                text_padding=torch.zeros(batch, text_tokens, dtype=torch.bool))
+    return PolicyBatch(points=points, prev_action=torch.randn(batch, 8, generator=g), centre=torch.zeros(batch, 3),
+                       radius=torch.ones(batch), step=torch.tensor([0, 3][:batch]), instruction=["reach"] * batch,
+                       text=torch.randn(batch, text_tokens, config.text_dim, generator=g),
+                       text_padding=torch.zeros(batch, text_tokens, dtype=torch.bool))
 
 
 @pytest.fixture
@@ -69,7 +71,7 @@ def policy():
 
 
 def test_forward_shapes_follow_the_docstrings(policy):
-    out = policy(**inputs(TINY))
+    out = policy(inputs(TINY))
     assert isinstance(out, PolicyOutput)
     assert out.position.shape == (2, 3) and out.quaternion.shape == (2, 4) and out.open_logit.shape == (2,)
     assert out.heatmap.shape == (2, TINY.num_groups)
@@ -80,15 +82,14 @@ def test_forward_shapes_follow_the_docstrings(policy):
 
 def test_encoding_is_invariant_to_point_order(policy):
     batch = inputs(TINY, batch=1)
-    centres, members = group_cloud_torch(batch["points"][..., :3], TINY.num_groups, TINY.group_size)
-    reference = policy(**batch, centre_idx=centres, group_idx=members)
+    centres, members = group_cloud_torch(batch.points[..., :3], TINY.num_groups, TINY.group_size)
+    reference = policy(replace(batch, centre_idx=centres, group_idx=members))
     perm = torch.randperm(TINY.num_points)
     inverse = torch.argsort(perm)
-    shuffled = dict(batch, points=batch["points"][:, perm])
     # the same groups expressed in the new point order, with the groups and each group's members reordered
     group_order = torch.randperm(TINY.num_groups)
-    out = policy(**shuffled, centre_idx=inverse[centres][:, group_order],
-                 group_idx=inverse[members][:, group_order][..., torch.randperm(TINY.group_size)])
+    out = policy(replace(batch, points=batch.points[:, perm], centre_idx=inverse[centres][:, group_order],
+                         group_idx=inverse[members][:, group_order][..., torch.randperm(TINY.group_size)]))
     assert torch.allclose(out.position, reference.position, atol=1e-5)
     assert torch.allclose(out.quaternion, reference.quaternion, atol=1e-5)
     assert torch.allclose(out.heatmap, reference.heatmap[:, group_order], atol=1e-6)
@@ -96,21 +97,21 @@ def test_encoding_is_invariant_to_point_order(policy):
 
 def test_masked_padding_tokens_have_no_effect(policy):
     batch = inputs(TINY, text_tokens=5)
-    reference = policy(**batch)
-    padded_text = torch.cat([batch["text"], 100 * torch.randn(2, 4, TINY.text_dim)], dim=1)
-    padding = torch.cat([batch["text_padding"], torch.ones(2, 4, dtype=torch.bool)], dim=1)
-    out = policy(**dict(batch, text=padded_text, text_padding=padding))
+    reference = policy(batch)
+    padded_text = torch.cat([batch.text, 100 * torch.randn(2, 4, TINY.text_dim)], dim=1)
+    padding = torch.cat([batch.text_padding, torch.ones(2, 4, dtype=torch.bool)], dim=1)
+    out = policy(replace(batch, text=padded_text, text_padding=padding))
     assert torch.allclose(out.position, reference.position, atol=1e-5)
     assert torch.allclose(out.open_logit, reference.open_logit, atol=1e-5)
-    unmasked = policy(**dict(batch, text=padded_text, text_padding=torch.zeros_like(padding)))
+    unmasked = policy(replace(batch, text=padded_text, text_padding=torch.zeros_like(padding)))
     assert not torch.allclose(unmasked.position, reference.position, atol=1e-4)
 
 
 def test_decoder_layer_l_attends_to_encoder_layer_l(policy):
     batch = inputs(TINY)
-    encoding = policy.encoder(batch["points"])
-    tokens, positions, padding = policy.prompts(batch["prev_action"], batch["centre"], batch["radius"],
-                                                batch["step"], batch["text"], batch["text_padding"])
+    encoding = policy.encoder(batch.points)
+    tokens, positions, padding = policy.prompts(batch.prev_action, batch.centre, batch.radius, batch.step,
+                                                batch.text, batch.text_padding)
     _, reference = policy.decoder(tokens, positions, encoding, padding, return_layers=True)
     for changed in range(TINY.depth):
         layers = list(encoding.layers)
@@ -179,13 +180,13 @@ def test_tiny_policy_overfits_a_handful_of_keysteps():
     optimizer = torch.optim.AdamW(policy.parameters(), lr=2e-3)
     first = None
     for _ in range(150):
-        loss = policy_loss(policy(**batch), target)
+        loss = policy_loss(policy(batch), target)
         optimizer.zero_grad()
         loss.total.backward()
         optimizer.step()
         first = first if first is not None else loss.total.item()
     policy.eval()
-    out = policy(**batch)
+    out = policy(batch)
     assert loss.total.item() < 0.05 * first
     assert (out.position - target[:, :3]).norm(dim=1).max() < 0.05
     assert ((out.open_logit > 0).float() == target[:, 7]).all()

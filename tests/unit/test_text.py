@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from sugar_policy.model.config import TextConfig
 from sugar_policy.model.text import MiniLMTextEncoder, TextEncoderError, build_text_encoder
 
 
@@ -28,12 +29,12 @@ def test_minilm_distinguishes_colours_and_caches_each_string(minilm):
 
 
 def test_missing_backends_and_weights_raise_clear_errors(tmp_path):
-    with pytest.raises(TextEncoderError, match="unknown text backend"):
-        build_text_encoder("bert")
+    with pytest.raises(ValueError, match="unknown text backend"):
+        TextConfig(backend="bert")
     with pytest.raises(TextEncoderError, match="does not exist"):
-        build_text_encoder("minilm", checkpoint=str(tmp_path / "nowhere"))
+        build_text_encoder(TextConfig("minilm", checkpoint=str(tmp_path / "nowhere")))
     with pytest.raises(TextEncoderError, match="model_name"):
-        build_text_encoder("openclip")
+        build_text_encoder(TextConfig("openclip"))
     with pytest.raises(TextEncoderError, match="open-clip-torch|checkpoint"):
-        build_text_encoder("openclip", checkpoint=str(tmp_path / "missing.pt"), model_name="ViT-B-32",
-                           feature_dim=512)
+        build_text_encoder(TextConfig("openclip", checkpoint=str(tmp_path / "missing.pt"), model_name="ViT-B-32",
+                                      feature_dim=512))

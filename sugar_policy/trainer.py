@@ -1,0 +1,319 @@
+"""The training loop every objective shares (behaviour cloning now, pre-training next): it only trains.
+
+``Trainer.fit`` seeds, builds the dataset and model through a callback (so their random draws follow the seed
+in a fixed order), then runs AdamW with linear warm-up and cosine decay, gradient clipping, a step and time
+budget, metrics (``metrics.csv`` and TensorBoard), checkpoints in a ``RunLayout`` and resume from the latest
+one, in one process or under ``torchrun`` (DistributedDataParallel; gloo on CPU, NCCL on GPU). What a batch is
+and what the loss is belong to the objective; what a checkpoint holds besides the trainer state belongs to the
+caller's ``save_model``. Collecting data is never the trainer's job.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_model
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from tqdm import tqdm
+
+from sugar_policy.files import write_json_atomic
+from sugar_policy.model.pretrained import WEIGHTS_FILE, RunLayout, write_checkpoint_dir
+from sugar_policy.strict import reject_unknown_keys
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW and its schedule."""
+
+    lr: float = 1e-4
+    """Peak learning rate (SUGAR: 5e-5 from scratch, 2e-5 pre-trained, for 200k steps; 1e-4 did best of
+    1e-4 / 5e-4 in 10-demo runs of 1.5-4k steps)."""
+    weight_decay: float = 0.05
+    """AdamW weight decay (not on biases, norms, learned tokens or embeddings)."""
+    warmup_steps: int = 100
+    """Linear warm-up steps before the cosine decay."""
+    grad_clip: float = 1.0
+    """Gradient norm clip."""
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and self.grad_clip > 0):
+            raise ValueError(f"lr and grad_clip must be > 0, got {self.lr}, {self.grad_clip}")
+        if not (self.weight_decay >= 0 and self.warmup_steps >= 0):
+            raise ValueError(f"weight_decay and warmup_steps must be >= 0, got {self.weight_decay}, "
+                             f"{self.warmup_steps}")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> OptimConfig:
+        reject_unknown_keys(cls, values, "optimiser config")
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class TrainerConfig:
+    """How long and how the loop runs."""
+
+    steps: int = 3000
+    """Optimiser steps."""
+    batch_size: int = 8
+    """Samples per step (per process under torchrun)."""
+    minutes: float | None = None
+    """Stop (and save) once training has run this many minutes."""
+    seed: int = 0
+    """Seed of initialisation, sampling and augmentation."""
+    num_workers: int = 0
+    """Data-loader processes."""
+    log_every: int = 10
+    """Steps between metric rows."""
+    save_every: int = 500
+    """Steps between checkpoints (the last step is always saved)."""
+    device: str = "auto"
+    """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Optimiser and schedule."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "save_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.minutes is not None and self.minutes <= 0:
+            raise ValueError(f"minutes must be > 0, got {self.minutes}")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TrainerConfig:
+        reject_unknown_keys(cls, values, "trainer config")
+        values = dict(values)
+        if isinstance(values.get("optim"), dict):
+            values["optim"] = OptimConfig.from_dict(values["optim"])
+        return cls(**values)
+
+
+class Objective(Protocol):
+    """The loss of one batch; ``metric_names`` are the keys of the scalars it returns (first: the total)."""
+
+    metric_names: tuple[str, ...]
+
+    def __call__(self, model: torch.nn.Module, batch) -> tuple[torch.Tensor, dict[str, float]]: ...
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device cuda asked for but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def init_distributed() -> tuple[int, int]:
+    """(rank, world size); joins the process group when started by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), dist.get_world_size()) if world > 1 else (0, 1)
+
+
+def broadcast(value, world: int):
+    """Rank 0's ``value`` on every rank."""
+    if world == 1:
+        return value
+    holder = [value]
+    dist.broadcast_object_list(holder, src=0)
+    return holder[0]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def parameter_checksum(model: torch.nn.Module) -> float:
+    return float(sum(p.detach().double().sum() * (i + 1) for i, p in enumerate(model.parameters())))
+
+
+def build_optimizer(model: torch.nn.Module, config: OptimConfig, steps: int, device: torch.device,
+                    no_decay_names: frozenset[str] = frozenset()):
+    """AdamW (no decay on 1-d parameters and ``no_decay_names``) and its warm-up + cosine schedule."""
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+
+    def no_decay(name: str, parameter: torch.nn.Parameter) -> bool:
+        return parameter.ndim < 2 or name in no_decay_names
+
+    groups = [{"params": [p for n, p in named if not no_decay(n, p)], "weight_decay": config.weight_decay},
+              {"params": [p for n, p in named if no_decay(n, p)], "weight_decay": 0.0}]
+    optimizer = torch.optim.AdamW(groups, lr=config.lr, fused=device.type in ("cpu", "cuda"))
+
+    def schedule(step: int) -> float:
+        if step < config.warmup_steps:
+            return (step + 1) / config.warmup_steps
+        progress = (step - config.warmup_steps) / max(1, steps - config.warmup_steps)
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+
+def rng_state() -> dict:
+    """RNG states in types ``torch.load(weights_only=True)`` accepts (tensors, tuples, numbers)."""
+    name, keys, position, has_gauss, gauss = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": random.getstate(),
+            "numpy": (name, torch.from_numpy(keys.astype(np.int64)), position, has_gauss, gauss)}
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    name, keys, position, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), position, has_gauss, gauss))
+
+
+class Trainer:
+    """One training run in ``layout``; rank 0 writes the files."""
+
+    def __init__(self, config: TrainerConfig, layout: RunLayout, rank: int = 0, world: int = 1):
+        self.config, self.layout, self.rank, self.world = config, layout, rank, world
+        device = resolve_device(config.device)
+        if device.type == "cuda":
+            torch.cuda.set_device(rank % torch.cuda.device_count())
+            device = torch.device("cuda", rank % torch.cuda.device_count())
+        self.device = device
+
+    def fit(self, build: Callable[[], tuple[Dataset, torch.nn.Module]], collate: Callable, objective: Objective,
+            save_model: Callable[[torch.nn.Module, Path, int], None], resume: bool = False,
+            no_decay_names: frozenset[str] = frozenset()) -> Path:
+        """Seed, ``build()`` the dataset and model, train; returns the last checkpoint directory.
+
+        ``save_model(model, directory, step)`` writes the model's part of a checkpoint; ``resume`` continues
+        from ``layout.latest()`` (weights, optimiser, schedule, RNG states, step).
+        """
+        config, layout = self.config, self.layout
+        seed_everything(config.seed)
+        dataset, model = build()
+        model = model.to(self.device)
+        optimizer, scheduler = build_optimizer(model, config.optim, config.steps, self.device, no_decay_names)
+        step = 0
+        if resume:
+            latest = layout.latest()
+            if latest is None:
+                raise FileNotFoundError(f"nothing to resume: {layout.checkpoints} has no checkpoint yet")
+            load_model(model, str(latest / WEIGHTS_FILE), strict=True)
+            state = torch.load(latest / RunLayout.TRAINER_STATE, map_location="cpu", weights_only=True)
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            step = state["step"]
+            set_rng_state(state["rng"])
+        trained = DistributedDataParallel(model) if self.world > 1 else model
+        sampler = DistributedSampler(dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
+                                     seed=config.seed, drop_last=False)
+        loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate,
+                            num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size * self.world,
+                            persistent_workers=config.num_workers > 0)
+        logger = MetricsLogger(layout, objective.metric_names, enabled=self.rank == 0, resume=resume)
+        bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=self.rank != 0)
+        start = time.perf_counter()
+        epoch = step // max(1, len(loader))  # a resumed run restarts its current epoch's (seeded) order
+        model.train()
+        done = step >= config.steps
+        while not done:
+            sampler.set_epoch(epoch)
+            if hasattr(dataset, "set_epoch"):
+                dataset.set_epoch(epoch)
+            for batch in loader:
+                loss, scalars = objective(trained, batch.to(self.device))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                step += 1
+                bar.update(1)
+                if step % config.log_every == 0 or step == config.steps:
+                    logger.log(step, {**scalars, "grad_norm": float(grad_norm), "lr": scheduler.get_last_lr()[0]})
+                    bar.set_postfix(loss=f"{scalars[objective.metric_names[0]]:.4f}")
+                done = step >= config.steps or self._out_of_time(start)
+                if self.rank == 0 and (step % config.save_every == 0 or done):
+                    self._save(model, optimizer, scheduler, step, save_model)
+                if done:
+                    break
+            epoch += 1
+        bar.close()
+        logger.close()
+        self._check_ranks_agree(model)
+        return layout.step_dir(step)
+
+    def _out_of_time(self, start: float) -> bool:
+        budget = self.config.minutes
+        out = budget is not None and time.perf_counter() - start > 60 * budget
+        if self.world > 1:  # every rank stops at the same step
+            flag = torch.tensor([float(out)], device=self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            out = bool(flag.item())
+        return out
+
+    def _save(self, model, optimizer, scheduler, step: int, save_model) -> None:
+        def write(directory: Path) -> None:
+            save_model(model, directory, step)
+            state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": step,
+                     "rng": rng_state()}
+            torch.save(state, directory / RunLayout.TRAINER_STATE)
+
+        self.layout.checkpoints.mkdir(parents=True, exist_ok=True)
+        self.layout.mark_latest(write_checkpoint_dir(self.layout.step_dir(step), write))
+
+    def _check_ranks_agree(self, model) -> None:
+        if self.world == 1:
+            return
+        checksums = [None] * self.world
+        dist.all_gather_object(checksums, parameter_checksum(model))
+        if self.rank == 0:
+            write_json_atomic(self.layout.root / "ddp_sync.json", {"checksums": checksums})
+        if len(set(checksums)) != 1:
+            raise RuntimeError(f"DDP ranks diverged: parameter checksums {checksums}")
+        dist.barrier()
+
+
+class MetricsLogger:
+    """``metrics.csv`` (step, the objective's scalars, grad_norm, lr, seconds) and TensorBoard, on rank 0."""
+
+    def __init__(self, layout: RunLayout, metric_names: tuple[str, ...], enabled: bool, resume: bool):
+        self.enabled = enabled
+        self.columns = ("step", *metric_names, "grad_norm", "lr", "seconds")
+        self.start = time.perf_counter()
+        if not enabled:
+            return
+        from torch.utils.tensorboard import SummaryWriter
+
+        path = layout.metrics
+        self._csv_handle = open(path, "a" if resume and path.exists() else "w", newline="")  # noqa: SIM115
+        self._csv = csv.writer(self._csv_handle)
+        if self._csv_handle.tell() == 0:
+            self._csv.writerow(self.columns)
+        self._tb = SummaryWriter(str(layout.tensorboard))
+
+    def log(self, step: int, scalars: dict) -> None:
+        if not self.enabled:
+            return
+        seconds = time.perf_counter() - self.start
+        self._csv.writerow([step, *(f"{scalars[c]:.6g}" for c in self.columns[1:-1]), f"{seconds:.2f}"])
+        self._csv_handle.flush()
+        for name, value in scalars.items():
+            self._tb.add_scalar(f"train/{name}", value, step)
+
+    def close(self) -> None:
+        if self.enabled:
+            self._csv_handle.close()
+            self._tb.close()

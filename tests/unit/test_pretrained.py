@@ -1,0 +1,144 @@
+"""The self-contained policy: saved-policy files, the run layout, the legacy format, acting on observations."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from sugar_envs.observation import ObservationConfig
+from sugar_envs.options import EnvOptions
+from sugar_policy.model.batch import PolicyBatch
+from sugar_policy.model.config import ModelConfig, TextConfig
+from sugar_policy.model.policy import SugarPolicy
+from sugar_policy.model.pretrained import (
+    POLICY_FILE,
+    WEIGHTS_FILE,
+    LegacyCheckpointError,
+    RunLayout,
+    convert_legacy,
+    load_matching_parameters,
+    write_checkpoint_dir,
+)
+from sugar_policy.model.processor import observation_sample
+
+TINY = ModelConfig(num_points=64, num_groups=8, group_size=8, dim=32, depth=2, heads=2,
+                   pointnet_widths=(8, 16, 32), drop_path=0.0, text_dim=12, max_text_tokens=8)
+OPTIONS = EnvOptions(observation=ObservationConfig(num_points=300), robot_mesh="full")
+
+
+class HashTextEncoder:
+    """Deterministic per-string token states without a language model (feature size of TINY)."""
+
+    feature_dim = TINY.text_dim
+
+    def encode(self, texts, device="cpu"):
+        tokens = torch.stack([torch.randn(3, self.feature_dim, generator=torch.Generator().manual_seed(len(t)))
+                              for t in texts])
+        return tokens.to(device), torch.zeros(len(texts), 3, dtype=torch.bool, device=device)
+
+
+def tiny_policy(seed=0, **kwargs) -> SugarPolicy:
+    torch.manual_seed(seed)
+    policy = SugarPolicy(TINY, TextConfig(), OPTIONS, ("SugarReachTarget-v0",), **kwargs)
+    policy.attach_text_encoder(HashTextEncoder())
+    return policy.eval()
+
+
+def observation(seed=0, points=300) -> dict:
+    rng = np.random.default_rng(seed)
+    cloud = np.concatenate([rng.uniform(-0.3, 0.3, (points, 3)), rng.uniform(0, 1, (points, 3))], 1)
+    return {"pointcloud": cloud.astype(np.float32), "instance_id": np.ones(points, np.int32),
+            "gripper_pose": np.array([0.1, 0, 0.3, 0, 1, 0, 0], np.float32),
+            "gripper_open": np.array([1.0], np.float32), "keystep": np.array([0], np.int32),
+            "instruction": "reach the red target"}
+
+
+def test_save_and_load_give_the_same_policy_and_its_metadata(tmp_path):
+    policy = tiny_policy(step=42)
+    policy.save_pretrained(tmp_path / "p")
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == [WEIGHTS_FILE, POLICY_FILE]
+    loaded = SugarPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.config == TINY and loaded.env_options == OPTIONS and loaded.tasks == ("SugarReachTarget-v0",)
+    assert loaded.step == 42 and loaded.source == tmp_path / "p" and not loaded.training
+    own, other = policy.state_dict(), loaded.state_dict()
+    assert own.keys() == other.keys() and all(torch.equal(own[k], other[k]) for k in own)
+    loaded.attach_text_encoder(HashTextEncoder())
+    policy.reset(seed=5)
+    loaded.reset(seed=5)
+    assert np.array_equal(policy.select_action(observation()), loaded.select_action(observation()))
+
+
+def test_a_run_directory_loads_its_latest_checkpoint(tmp_path):
+    layout = RunLayout(tmp_path / "run")
+    for step in (10, 20):
+        directory = write_checkpoint_dir(layout.step_dir(step), tiny_policy(seed=step, step=step).save_pretrained)
+        layout.mark_latest(directory)
+    assert SugarPolicy.from_pretrained(layout.root).step == 20
+    assert SugarPolicy.from_pretrained(layout.step_dir(10)).step == 10
+    with pytest.raises(FileNotFoundError, match="no checkpoint yet"):
+        SugarPolicy.from_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no policy"):
+        SugarPolicy.from_pretrained(tmp_path / "nowhere")
+
+
+def test_select_action_takes_the_env_observation_and_is_repeatable_per_episode_seed():
+    policy = tiny_policy()
+    policy.reset(seed=3)
+    first = policy.select_action(observation())
+    assert first.shape == (8,) and first.dtype == np.float32 and np.isclose(np.linalg.norm(first[3:7]), 1)
+    assert first[7] in (0.0, 1.0)
+    policy.reset(seed=3)
+    assert np.array_equal(policy.select_action(observation()), first)
+    policy.reset(seed=4)  # another re-sampling of the 300 points to 64
+    assert not np.array_equal(policy.select_action(observation()), first)
+    with pytest.raises(ValueError, match="lacks"):
+        policy.select_action({"pointcloud": observation()["pointcloud"]})
+
+
+def test_the_processor_normalises_and_groups_like_training():
+    sample = observation_sample(observation(), TINY, np.random.default_rng(0))
+    batch = PolicyBatch.collate([sample])
+    assert batch.points.shape == (1, 64, 6) and batch.centre_idx.shape == (1, 8)
+    assert batch.group_idx.shape == (1, 8, 8) and batch.points[..., :3].norm(dim=-1).max() <= 1 + 1e-6
+    assert batch.prev_action.shape == (1, 8) and batch.step.tolist() == [0]
+    with pytest.raises(ValueError, match="centre must have shape"):
+        PolicyBatch(points=batch.points, centre=torch.zeros(2, 3), radius=batch.radius,
+                    prev_action=batch.prev_action, step=batch.step, instruction=["x"])
+
+
+def legacy_run(tmp_path, policy: SugarPolicy):
+    """A run in the layout before saved policies: config.json + checkpoints/last.pt holding a pickled dict."""
+    run = tmp_path / "legacy"
+    (run / "checkpoints").mkdir(parents=True)
+    train = {"tasks": ["SugarReachTarget-v0"], "out": str(run), "text_backend": "minilm", "text_checkpoint": None,
+             "text_model_name": None, "text_feature_dim": None}
+    env_options = {"observation": OPTIONS.observation.to_dict(), "robot_mesh": "full"}
+    torch.save({"model": policy.state_dict(), "step": 7, "train_config": train,
+                "model_config": TINY.to_dict(), "env_options": env_options}, run / "checkpoints" / "last.pt")
+    (run / "config.json").write_text(json.dumps({"train": train, "model": TINY.to_dict(),
+                                                 "env_options": env_options}))
+    return run
+
+
+def test_a_checkpoint_of_the_earlier_layout_says_how_to_convert_it_and_converts(tmp_path):
+    policy = tiny_policy()
+    run = legacy_run(tmp_path, policy)
+    for path in (run, run / "checkpoints" / "last.pt"):
+        with pytest.raises(LegacyCheckpointError, match="sugar-bc convert"):
+            SugarPolicy.from_pretrained(path)
+    converted = SugarPolicy.from_pretrained(convert_legacy(run, tmp_path / "converted"))
+    assert converted.step == 7 and converted.env_options == OPTIONS and converted.config == TINY
+    assert all(torch.equal(v, converted.state_dict()[k]) for k, v in policy.state_dict().items())
+
+
+def test_init_loads_parameters_by_name_and_shape_from_a_saved_policy(tmp_path):
+    tiny_policy(seed=1).save_pretrained(tmp_path / "source")
+    target = tiny_policy(seed=2)
+    report = load_matching_parameters(target, tmp_path / "source")
+    assert report["shape_mismatch"] == [] and report["not_in_checkpoint"] == [] and report["loaded"]
+    assert torch.equal(target.act_token, SugarPolicy.from_pretrained(tmp_path / "source").act_token)
+    wider = SugarPolicy(ModelConfig(**{**TINY.to_dict(), "pointnet_widths": (8, 16, 24)}))
+    report = load_matching_parameters(wider, tmp_path / "source")
+    assert "encoder.tokenizer.local_part.weight" in report["shape_mismatch"]
+    assert "encoder.blocks.0.attn.q.weight" in report["loaded"]
