@@ -64,8 +64,8 @@ def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
     wanted_seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
     result = json.loads(eval_file.read_text()) if eval_file.exists() else None
     if result is None or result["seeds"] != wanted_seeds:
-        result = evaluate_task(SugarPolicy.from_pretrained(run_dir, "cpu"), args.task, args.episodes, args.eval_seed, [0],
-                               out=root / "eval", commit=git_commit())
+        result = evaluate_task(SugarPolicy.from_pretrained(run_dir, "cpu"), args.task, args.episodes,
+                               args.eval_seed, [0], out=root / "eval", commit=git_commit())
     return {"demo_seed": demo_seed, "train_seed": train_seed, **json.loads(report_file.read_text()),
             "success_rate": result["success_rate"], "ci95": result["ci95"]}
 

@@ -13,6 +13,7 @@ import argparse
 import platform
 import statistics
 import time
+
 import numpy as np
 import torch
 

@@ -116,8 +116,11 @@ def _task_source(decorator: ast.Call, path: Path, module: str) -> TaskSource:
     if len(limits) != 1:
         raise ValueError(f"{where}: @{DECORATOR} needs keystep_limit= as a keyword")
     keystep_limit = _literal(limits[0], "keystep_limit", where)
-    check_task_id(task_id)
-    check_keystep_limit(task_id, keystep_limit)
+    try:
+        check_task_id(task_id)
+        check_keystep_limit(task_id, keystep_limit)
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
     return TaskSource(task_id, keystep_limit, module)
 
 

@@ -1,7 +1,7 @@
 """Fusing camera points into the fixed-size observation cloud (pure numpy, no simulator).
 
-Order of operations (TASKS.md): drop pixels without geometry, crop to the workspace box, remove the table
-(points at or below the table top plus a margin) unless it is kept, keep one point per voxel, then sample
+Order of operations (docs/environment.md): drop pixels without geometry, crop to the workspace box, remove the
+table (points at or below the table top plus a margin) unless it is kept, keep one point per voxel, then sample
 exactly N points (without replacement when there are enough, every point once plus random repeats when not).
 """
 

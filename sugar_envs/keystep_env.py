@@ -4,7 +4,7 @@
 executes the joint path through ManiSkill's joint-position controller without rendering, retries (like SUGAR's
 evaluator: up to ``max_retries`` attempts until the tool is within ``retry_tolerance``), then opens or closes
 the gripper if the openness changed, renders the three cameras once and checks success. The observation is
-described in ``sugar_envs.observation``.
+described in ``sugar_envs.observation``; docs/environment.md has the whole contract.
 """
 
 from __future__ import annotations

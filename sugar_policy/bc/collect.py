@@ -23,7 +23,6 @@ import tyro
 from tqdm import tqdm
 
 from sugar_envs.options import EnvOptions
-
 from sugar_policy.bc.demo_format import (
     DemoFile,
     Episode,
@@ -256,7 +255,3 @@ def format_reports(reports: list[TaskReport]) -> str:
         lines.append(f"{r.task:<24} {r.demos:>6} {r.new_demos:>5} {r.expert_failures:>12} "
                      f"{r.seconds_per_demo:>7.2f} {r.file_bytes / 1e6:>7.2f} {r.file_bytes / 1e3 / r.demos:>8.1f}")
     return "\n".join(lines)
-
-
-def default_workers() -> int:
-    return max(1, min(4, (os.cpu_count() or 1)))

@@ -1,6 +1,7 @@
 """sugar-bc train / eval end to end on a tiny collection (CPU, seconds)."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -61,11 +62,14 @@ def test_train_writes_config_checkpoints_and_logs_and_resumes(demos, tmp_path):
 
 
 def test_resuming_gives_the_weights_of_an_uninterrupted_run(demos, tmp_path):
-    train(config(demos, tmp_path / "whole", steps=6))
-    train(config(demos, tmp_path / "parts", steps=3))
-    train(config(demos, tmp_path / "parts", steps=6), resume=True)
-    whole, parts = weights(tmp_path / "whole"), weights(tmp_path / "parts")
-    assert all(torch.equal(whole[k], parts[k]) for k in whole)
+    train(config(demos, tmp_path / "whole"))
+    whole = weights(tmp_path / "whole")
+    layout = RunLayout(tmp_path / "whole")  # as if killed right after the step-3 checkpoint
+    shutil.rmtree(layout.step_dir(6))
+    layout.mark_latest(layout.step_dir(3))
+    train(config(demos, tmp_path / "whole"), resume=True)
+    resumed = weights(tmp_path / "whole")
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
 
 
 def test_same_seed_gives_the_same_weights(demos, tmp_path):

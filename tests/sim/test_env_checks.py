@@ -7,11 +7,15 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env as gymnasium_check_env
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-import sugar_envs
-from sugar_envs.wrappers import make_sb3_env
+pytest.importorskip("sapien")
+
+from gymnasium.utils.env_checker import check_env as gymnasium_check_env  # noqa: E402
+from stable_baselines3.common.env_checker import check_env as sb3_check_env  # noqa: E402
+
+import sugar_envs  # noqa: E402
+from sugar_envs.rollout import run_expert  # noqa: E402
+from sugar_envs.wrappers import make_sb3_env  # noqa: E402
 
 pytestmark = pytest.mark.sim
 TASK_IDS = sugar_envs.task_ids()
@@ -113,10 +117,11 @@ def test_episode_truncates_at_the_keystep_limit(env):
 
 def test_expert_solves_two_seeds(env):
     for seed in (100, 101):
-        env.reset(seed=seed)
-        for action in env.unwrapped.expert_keysteps():
-            _, _, terminated, _, info = env.step(action)
-        assert terminated and info["success"], (seed, info)
+        rollout = run_expert(env, seed)
+        assert rollout.terminated and rollout.success, (seed, rollout.info)
+        assert len(rollout.observations) == rollout.keysteps + 1 == len(rollout.step_timings) + 1
+        assert all(a.dtype == np.float32 and a.shape == (8,) for a in rollout.actions)
+        assert rollout.seconds >= rollout.plan_s + rollout.execute_s + rollout.observe_s > 0
 
 
 @pytest.mark.parametrize("task_id", TASK_IDS)

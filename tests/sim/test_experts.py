@@ -3,8 +3,10 @@
 import gymnasium
 import pytest
 
-import sugar_envs
-from sugar_envs.__main__ import run_expert_episode
+pytest.importorskip("sapien")
+
+import sugar_envs  # noqa: E402
+from sugar_envs.rollout import run_expert  # noqa: E402
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 SEEDS = range(50)
@@ -14,9 +16,9 @@ SEEDS = range(50)
 def test_expert_success_rates(task_id):
     env = gymnasium.make(task_id)
     variations = env.unwrapped.spec_task.num_variations
-    first = sum(run_expert_episode(env, seed, 0)["success"] for seed in SEEDS)
+    first = sum(run_expert(env, seed, 0).success for seed in SEEDS)
     episodes = max(50, 5 * variations)
-    mixed = sum(run_expert_episode(env, 1000 + i, i % variations)["success"] for i in range(episodes))
+    mixed = sum(run_expert(env, 1000 + i, i % variations).success for i in range(episodes))
     env.close()
     print(f"{task_id}: variation 0 {first}/{len(SEEDS)}, all variations {mixed}/{episodes}")
     assert first >= 48, f"{task_id}: expert solved {first}/50 seeds of variation 0"

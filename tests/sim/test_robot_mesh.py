@@ -2,7 +2,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from sugar_envs.robot import FULL_URDF, lowpoly_panda_urdf
+pytest.importorskip("mani_skill")
+
+from sugar_envs.robot import FULL_URDF, lowpoly_panda_urdf  # noqa: E402
 
 pytestmark = pytest.mark.sim
 

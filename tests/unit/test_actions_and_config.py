@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sugar_envs.keystep_env import parse_action
+from sugar_envs.actions import keystep, parse_action
 from sugar_envs.observation import ObservationConfig, observation_space
 
 
@@ -21,6 +21,13 @@ def test_action_quaternion_is_normalised():
 def test_bad_actions_raise_with_a_reason(bad, message):
     with pytest.raises(ValueError, match=message):
         parse_action(bad)
+
+
+def test_keystep_layout_is_what_parse_action_reads():
+    k = keystep([1, 2, 3], [0, 1, 0, 0], gripper_open=False)
+    assert k.dtype == np.float32 and k.tolist() == [1, 2, 3, 0, 1, 0, 0, 0]
+    position, quat, open_ = parse_action(keystep([0.1, 0.2, 0.3], [0, 0, 0, 3], gripper_open=True))
+    assert np.allclose(position, [0.1, 0.2, 0.3]) and np.allclose(quat, [0, 0, 0, 1]) and open_ is True
 
 
 def test_observation_config_rejects_unknown_keys_and_bad_values():

@@ -1,7 +1,6 @@
 import numpy as np
-import pytest
 
-from sugar_envs.approach import open_fingers_clear, screw_path, tool_yaw, wrap_half_turn, wrap_quarter_turn
+from sugar_envs.approach import open_fingers_clear, screw_path
 
 
 def _se2(x: float, y: float, yaw: float) -> np.ndarray:
@@ -30,20 +29,6 @@ def test_screw_path_is_the_constant_twist_motion_between_the_poses():
 def test_screw_path_without_turn_is_a_straight_line():
     path = screw_path(np.zeros(3), 0.3, np.array([1.0, 2.0, 3.0]), 0.3, np.array([0.0, 0.5, 1.0]))
     assert np.allclose(path, [[0, 0, 0], [0.5, 1, 1.5], [1, 2, 3]])
-
-
-def test_tool_yaw_reads_back_a_top_down_yaw():
-    for yaw in (-2.0, 0.0, 0.7, 3.0):
-        # tool pointing down (a half turn about x), then turned by yaw about the world z axis
-        top_down = np.array([0.0, np.cos(yaw / 2), np.sin(yaw / 2), 0.0])
-        assert tool_yaw(top_down) == pytest.approx(yaw, abs=1e-9)
-
-
-def test_wraps_fold_into_their_ranges():
-    angles = np.linspace(-7, 7, 101)
-    assert all(-np.pi / 2 <= wrap_half_turn(a) < np.pi / 2 for a in angles)
-    assert all(-np.pi / 4 <= wrap_quarter_turn(a) < np.pi / 4 for a in angles)
-    assert all(np.isclose(np.sin(2 * (wrap_half_turn(a) - a)), 0, atol=1e-9) for a in angles)
 
 
 def test_open_fingers_clear_sees_an_obstacle_below_the_path_and_beside_the_finger_span():

@@ -1,0 +1,22 @@
+"""The pure modules load no simulator: the check runs in a fresh interpreter, whose sys.modules is its own."""
+
+import subprocess
+import sys
+
+SIMULATOR_PACKAGES = ("sapien", "mani_skill", "mplib")
+
+
+def test_pure_modules_and_the_task_list_load_no_simulator():
+    code = (
+        "import sys\n"
+        "import gymnasium\n"
+        "import sugar_envs, sugar_envs.actions, sugar_envs.cache, sugar_envs.catalog, sugar_envs.fusion\n"
+        "import sugar_envs.geometry, sugar_envs.observation, sugar_envs.options, sugar_envs.registry\n"
+        "import sugar_envs.rollout, sugar_envs.sampling\n"
+        "ids = sugar_envs.task_ids()\n"
+        "assert ids and all(gymnasium.spec(i).max_episode_steps >= 1 for i in ids)\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {SIMULATOR_PACKAGES!r}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", f"simulator modules were imported: {out.stdout}"
