@@ -9,15 +9,13 @@ Both meshes run in the same process, task by task, so their ratio is meaningful 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
-from pathlib import Path
-
-import gymnasium
 
 import sugar_envs
+from sugar_envs.files import write_json_atomic
+from sugar_envs.options import EnvOptions
 from sugar_envs.rollout import run_expert
 
 MESHES = ("lowpoly", "full")
@@ -25,7 +23,7 @@ PARTS = ("plan", "execute", "observe")
 
 
 def measure(task_id: str, mesh: str, episodes: int) -> dict:
-    env = gymnasium.make(task_id, robot_mesh=mesh)
+    env = EnvOptions(robot_mesh=mesh).make(task_id)
     env.reset(seed=10_000)  # warm-up: shader compilation, planner caches
     start = time.perf_counter()
     rollouts = [run_expert(env, seed) for seed in range(episodes)]
@@ -53,12 +51,9 @@ def main() -> None:
         print(f"{r['task']:<24} {r['mesh']:<8} {1000 * r['plan_s']:>8.1f} {1000 * r['execute_s']:>8.1f} "
               f"{1000 * r['observe_s']:>8.1f} {1000 * r['keystep_s']:>10.1f} {r['episodes_per_min']:>7.1f} "
               f"{r['success']:>4}/{r['episodes']}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"machine": platform.node(), "processor": platform.processor(), "python": platform.python_version(),
             "note": "medians over every keystep of every episode; one process, both meshes back to back per task"}
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {write_json_atomic(args.out, {'meta': meta, 'rows': rows})}")
 
 
 if __name__ == "__main__":

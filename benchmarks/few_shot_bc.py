@@ -24,11 +24,11 @@ from pathlib import Path
 
 import torch
 
+from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import CollectConfig, collect, git_commit
 from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.bc.evaluate import evaluate_task
 from sugar_policy.bc.train import TrainConfig, load_run_config, train
-from sugar_policy.files import write_json_atomic
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout
 from sugar_policy.trainer import OptimConfig, TrainerConfig

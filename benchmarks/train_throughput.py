@@ -17,7 +17,7 @@ import time
 import numpy as np
 import torch
 
-from sugar_policy.files import write_json_atomic
+from sugar_envs.files import write_json_atomic
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS
 from sugar_policy.model.grouping import fpsample, group_cloud

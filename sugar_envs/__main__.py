@@ -8,12 +8,14 @@ demo    run every registered task's scripted expert for a few episodes, print su
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
 from importlib import metadata
 from pathlib import Path
+
+from sugar_envs.files import write_json_atomic
+from sugar_envs.options import EnvOptions
 
 PACKAGES = ("sugar-bench", "mani-skill", "sapien", "mplib", "gymnasium", "numpy", "torch", "trimesh")
 
@@ -36,11 +38,10 @@ def doctor(args: argparse.Namespace) -> int:
     except Exception as error:  # report, then fail: nothing below can work without a device
         print(f"render      NO DEVICE: {error}\n  run scripts/setup.sh (installs Mesa lavapipe on Debian 12)")
         return 1
-    import gymnasium
 
     import sugar_envs  # noqa: F401
 
-    env = gymnasium.make(args.task, robot_mesh=args.robot_mesh)
+    env = EnvOptions(robot_mesh=args.robot_mesh).make(args.task)
     times = []
     for seed in range(args.repeats + 1):
         env.reset(seed=seed)
@@ -53,7 +54,6 @@ def doctor(args: argparse.Namespace) -> int:
 
 
 def demo(args: argparse.Namespace) -> int:
-    import gymnasium
 
     import sugar_envs
     from sugar_envs.rollout import run_expert
@@ -62,7 +62,7 @@ def demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     rows, table = [], []
     for task_id in sugar_envs.task_ids():
-        env = gymnasium.make(task_id, render_mode="rgb_array", robot_mesh=args.robot_mesh)
+        env = EnvOptions(robot_mesh=args.robot_mesh).make(task_id, render_mode="rgb_array")
         obs, _ = env.reset(seed=0)
         rows.append({"title": task_id, "images": env.render(), "pointcloud": obs["pointcloud"]})
         episodes = [run_expert(env, seed) for seed in range(args.episodes)]
@@ -78,7 +78,7 @@ def demo(args: argparse.Namespace) -> int:
         print(f"{row['task']:<24} {row['success']:>7}/{row['episodes']:<6} {row['seconds_per_episode']:>10.2f} "
               f"{row['ms_per_observation']:>15.1f}")
     picture = save_task_overview(rows, out / "tasks_overview.png")
-    (out / "demo.json").write_text(json.dumps(table, indent=2))
+    write_json_atomic(out / "demo.json", table)
     print(f"\nwrote {picture} (camera views and fused point cloud of each task) and {out / 'demo.json'}")
     return 0 if all(r["success"] == r["episodes"] for r in table) else 1
 

@@ -6,6 +6,8 @@ from typing import NamedTuple
 
 
 class Colour(NamedTuple):
+    """A named colour of the variation table, rgb in [0, 1]."""
+
     name: str
     rgb: tuple[float, float, float]
 

@@ -17,6 +17,8 @@ TABLE_TOP_Z = 0.0
 
 @dataclass(frozen=True)
 class FusedCloud:
+    """The fixed-size observation cloud."""
+
     xyz: np.ndarray
     """(N, 3) float32, world frame, metres."""
     rgb: np.ndarray

@@ -34,6 +34,8 @@ GOAL_TOLERANCE = 0.01
 
 @dataclass(frozen=True)
 class PlanResult:
+    """The outcome of one planning request."""
+
     status: str
     """``screw`` or ``rrt`` on success, else the planners' failure messages."""
     positions: np.ndarray | None

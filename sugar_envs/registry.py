@@ -58,6 +58,8 @@ class Variations:
 
 @dataclass(frozen=True)
 class TaskSpec:
+    """Everything the registry knows about a task, declared by its ``@register_task``."""
+
     id: str
     """Gymnasium id of the keystep env, e.g. ``SugarPickLift-v0``."""
     env_cls: type

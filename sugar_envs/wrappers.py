@@ -12,6 +12,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.wrappers import RescaleAction
 
+from sugar_envs.options import EnvOptions
+
 
 class SB3Observation(gymnasium.ObservationWrapper):
     """Drops ``instruction`` and flattens ``pointcloud`` (N, 6) -> (6N,), point-major (x y z r g b per point)."""
@@ -33,8 +35,8 @@ class SB3Observation(gymnasium.ObservationWrapper):
         return out
 
 
-def make_sb3_env(task_id: str, **kwargs) -> gymnasium.Env:
-    """``gymnasium.make(task_id, **kwargs)`` wrapped for Stable-Baselines3."""
-    env = SB3Observation(gymnasium.make(task_id, **kwargs))
+def make_sb3_env(task_id: str, options: EnvOptions | None = None, **gymnasium_kwargs) -> gymnasium.Env:
+    """``options.make(task_id, **gymnasium_kwargs)`` wrapped for Stable-Baselines3."""
+    env = SB3Observation((options or EnvOptions()).make(task_id, **gymnasium_kwargs))
     shape = env.action_space.shape
     return RescaleAction(env, np.full(shape, -1.0, np.float32), np.full(shape, 1.0, np.float32))

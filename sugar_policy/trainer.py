@@ -28,7 +28,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from sugar_policy.files import write_json_atomic
+from sugar_envs.files import write_json_atomic
 from sugar_policy.model.pretrained import WEIGHTS_FILE, RunLayout, write_checkpoint_dir
 from sugar_policy.strict import reject_unknown_keys
 

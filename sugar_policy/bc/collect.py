@@ -37,6 +37,8 @@ from sugar_policy.bc.demo_format import (
 
 @dataclass(frozen=True)
 class TaskReport:
+    """What ``collect`` did for one task (a row of its table)."""
+
     task: str
     demos: int
     new_demos: int

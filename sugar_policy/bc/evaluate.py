@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sugar_policy.files import write_json_atomic
+from sugar_envs.files import write_json_atomic
 from sugar_policy.model.policy import SugarPolicy
 
 

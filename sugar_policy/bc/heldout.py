@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.dataset import KeystepDataset
-from sugar_policy.files import write_json_atomic
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.policy import SugarPolicy
 

@@ -16,10 +16,10 @@ import torch
 import tyro
 from tqdm import tqdm
 
+from sugar_envs.files import write_json_atomic
 from sugar_envs.options import EnvOptions
 from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.bc.demo_format import DemoFile, demo_path
-from sugar_policy.files import write_json_atomic
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss

@@ -46,6 +46,8 @@ def sinusoidal_table(length: int, dim: int) -> torch.Tensor:
 
 @dataclass
 class PolicyOutput:
+    """The policy's prediction for a batch."""
+
     position: torch.Tensor
     """(B, 3) predicted tool position, world frame (m)."""
     quaternion: torch.Tensor
@@ -198,6 +200,8 @@ class SugarPolicy(nn.Module):
 
 @dataclass
 class PolicyLoss:
+    """The terms of SUGAR's keystep loss (scalars)."""
+
     total: torch.Tensor
     position: torch.Tensor
     rotation: torch.Tensor

@@ -23,8 +23,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_model, save_model
 
+from sugar_envs.files import write_json_atomic
 from sugar_envs.options import EnvOptions
-from sugar_policy.files import write_json_atomic
 from sugar_policy.model.config import ModelConfig, TextConfig
 
 POLICY_FILE = "policy.json"

@@ -48,7 +48,7 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, key_padding: torch.Tensor | None = None):
-        """x (B, K, d) attends to memory (B, M, d); key_padding (B, M) True = ignore -> (B, K, d)."""
+        """X (B, K, d) attends to memory (B, M, d); key_padding (B, M) True = ignore -> (B, K, d)."""
         b, k, d = x.shape
         q = self.q(x).view(b, k, self.heads, -1).transpose(1, 2)  # B h K d/h
         key, value = self.kv(memory).view(b, memory.shape[1], 2, self.heads, -1).permute(2, 0, 3, 1, 4)
@@ -58,6 +58,8 @@ class Attention(nn.Module):
 
 
 class Mlp(nn.Sequential):
+    """Linear, GELU, linear: the transformer block's feed-forward part."""
+
     def __init__(self, dim: int, ratio: float):
         hidden = int(dim * ratio)
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
@@ -74,7 +76,7 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor | None = None,
                 key_padding: torch.Tensor | None = None) -> torch.Tensor:
-        """x (B, K, d); memory (B, M, d) for cross-attention, None for self-attention -> (B, K, d)."""
+        """X (B, K, d); memory (B, M, d) for cross-attention, None for self-attention -> (B, K, d)."""
         h = self.norm1(x)
         x = x + self.drop(self.attn(h, h if memory is None else memory, key_padding))
         return x + self.drop(self.mlp(self.norm2(x)))
@@ -100,7 +102,7 @@ class MiniPointNet(nn.Module):
         return x
 
     def forward(self, groups: torch.Tensor) -> torch.Tensor:
-        """groups (B, G, S, 6) -> tokens (B, G, d)."""
+        """Groups (B, G, S, 6) -> tokens (B, G, d)."""
         b, g, s, c = groups.shape
         local = self._bn(self.stage1, groups.reshape(b * g, s, c))  # BG S pooled
         pooled = local.max(dim=1, keepdim=True).values  # BG 1 pooled
@@ -134,7 +136,7 @@ class PointEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
                 group_idx: torch.Tensor | None = None) -> Encoding:
-        """points (B, N, 6) normalised xyz + rgb; centre_idx (B, G), group_idx (B, G, S) or None to compute."""
+        """Points (B, N, 6) normalised xyz + rgb; centre_idx (B, G), group_idx (B, G, S) or None to compute."""
         if centre_idx is None or group_idx is None:
             centre_idx, group_idx = group_cloud_torch(points[..., :3], self.config.num_groups,
                                                       self.config.group_size)

@@ -4,9 +4,9 @@ import torch
 from transforms3d.quaternions import quat2mat
 
 from sugar_policy.bc.dataset import KeystepDataset, rotate_sample_about_z
+from sugar_policy.bc.demo_format import consolidate, file_metadata, write_part
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.processor import normalise_cloud
-from sugar_policy.bc.demo_format import consolidate, file_metadata, write_part
 from tests.unit.test_demo_format import OPTIONS, TASK, make_episode
 
 

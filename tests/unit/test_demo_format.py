@@ -104,10 +104,9 @@ def test_malformed_episodes_are_not_written(tmp_path):
 
 
 def test_a_second_writer_is_refused(tmp_path):
-    with WriterLock(tmp_path, TASK):
-        with pytest.raises(RuntimeError, match="another process is writing"):
-            with WriterLock(tmp_path, TASK):
-                pass
+    with WriterLock(tmp_path, TASK), pytest.raises(RuntimeError, match="another process is writing"), \
+            WriterLock(tmp_path, TASK):
+        pass
     with WriterLock(tmp_path, TASK):  # released after the first one
         pass
 

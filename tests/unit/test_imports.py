@@ -6,13 +6,15 @@ import sys
 SIMULATOR_PACKAGES = ("sapien", "mani_skill", "mplib")
 
 
-def test_pure_modules_and_the_task_list_load_no_simulator():
+def test_pure_modules_the_task_list_and_the_policy_side_load_no_simulator():
     code = (
         "import sys\n"
         "import gymnasium\n"
         "import sugar_envs, sugar_envs.actions, sugar_envs.cache, sugar_envs.catalog, sugar_envs.fusion\n"
         "import sugar_envs.geometry, sugar_envs.observation, sugar_envs.options, sugar_envs.registry\n"
         "import sugar_envs.rollout, sugar_envs.sampling\n"
+        "import sugar_policy.model, sugar_policy.trainer, sugar_policy.bc.dataset, sugar_policy.bc.train\n"
+        "import sugar_policy.bc.heldout, sugar_policy.cli\n"
         "ids = sugar_envs.task_ids()\n"
         "assert ids and all(gymnasium.spec(i).max_episode_steps >= 1 for i in ids)\n"
         f"print(sorted(m for m in sys.modules if m.split('.')[0] in {SIMULATOR_PACKAGES!r}))\n"
