@@ -49,7 +49,7 @@ class TaskReport:
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What ``collect`` records."""
+    """``sugar-bc collect``: record scripted-expert demonstrations into one HDF5 file per task."""
 
     tasks: tuple[str, ...]
     """Registered task ids, or ``all``."""
