@@ -1,6 +1,12 @@
 """The keystep action (pure numpy): tool position (3, world frame, m), quaternion w x y z (4), openness (1).
 
 ``keystep`` builds one (the scripted experts); ``parse_action`` validates one (the env's ``step``).
+
+One rule for actions outside the action space: a wrong shape, NaN/inf or a zero quaternion is an error; any
+other action is brought into the space (the quaternion normalised, the position clipped to the workspace box, the
+openness clipped to [0, 1]) and the env reports in ``info["action_clipped"]`` whether the position or openness had
+to be clipped. A target inside the box that the arm cannot reach is not an error either: ``info["planner_status"]``
+says why the arm stayed.
 """
 
 from __future__ import annotations
@@ -19,8 +25,9 @@ def keystep(position, quaternion, gripper_open: bool) -> np.ndarray:
                            [1.0 if gripper_open else 0.0]]).astype(np.float32)
 
 
-def parse_action(action) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Validate a keystep action and return (position, unit quaternion w x y z, open)."""
+def parse_action(action, low=None, high=None) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+    """Validate a keystep action; returns (position clipped to [low, high] if given, unit quaternion w x y z, open,
+    whether the position or openness was clipped)."""
     array = np.asarray(action, dtype=np.float64)
     if array.shape != (8,):
         raise ValueError(f"action must have shape (8,) = position (3), quaternion (4), openness (1); "
@@ -31,4 +38,6 @@ def parse_action(action) -> tuple[np.ndarray, np.ndarray, bool]:
     norm = np.linalg.norm(quat)
     if norm < QUAT_NORM_EPS:
         raise ValueError(f"action quaternion {quat.tolist()} has (near) zero norm")
-    return array[:3], quat / norm, bool(array[7] >= OPEN_THRESHOLD)
+    position = array[:3] if low is None else np.clip(array[:3], low, high)
+    clipped = bool(np.any(position != array[:3]) or not 0.0 <= array[7] <= 1.0)
+    return position, quat / norm, bool(array[7] >= OPEN_THRESHOLD), clipped

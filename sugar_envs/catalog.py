@@ -18,6 +18,8 @@ from pathlib import Path
 TASK_ID_PATTERN = re.compile(r"^Sugar[A-Z][A-Za-z]*-v\d+$")
 TASK_PACKAGE = "sugar_envs.tasks"
 KEYSTEP_ENTRY_POINT = "sugar_envs.keystep_env:KeystepEnv"
+EPISODE_GUARD = "sugar_envs.wrappers:EpisodeGuard"
+"""Applied by ``gymnasium.make`` outside ``TimeLimit``: no step after a truncation (the env refuses the rest)."""
 DECORATOR = "register_task"
 
 
@@ -93,10 +95,12 @@ def task_ids() -> list[str]:
 def register_with_gymnasium() -> None:
     """Register each task's keystep env with Gymnasium by string entry point, truncated at its keystep limit."""
     import gymnasium
+    from gymnasium.envs.registration import WrapperSpec
 
+    guard = WrapperSpec(name="EpisodeGuard", entry_point=EPISODE_GUARD, kwargs={})
     for source in task_sources().values():
         gymnasium.register(id=source.id, entry_point=KEYSTEP_ENTRY_POINT, kwargs={"task": source.id},
-                           max_episode_steps=source.keystep_limit)
+                           max_episode_steps=source.keystep_limit, additional_wrappers=(guard,))
 
 
 def _called_name(func: ast.expr) -> str | None:

@@ -21,7 +21,7 @@ from gymnasium import spaces
 from sugar_envs.actions import parse_action
 from sugar_envs.cameras import CAMERA_UIDS
 from sugar_envs.fusion import FusedCloud, fuse_points
-from sugar_envs.observation import MAX_KEYSTEPS, observation_space
+from sugar_envs.observation import MAX_KEYSTEPS, is_int, observation_space
 from sugar_envs.options import EnvOptions
 from sugar_envs.planning import ArmPlanner
 from sugar_envs.registry import get_task
@@ -100,6 +100,7 @@ class KeystepEnv(gymnasium.Env):
         self._episode_seed = 0
         self._keystep = 0
         self._gripper_open = True
+        self._episode_over: str | None = "the env has not been reset"
         self._images: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ gymnasium API
@@ -116,13 +117,17 @@ class KeystepEnv(gymnasium.Env):
         self.task.reset(seed=self._episode_seed, options={"variation": int(variation)})
         self._keystep = 0
         self._gripper_open = True
+        self._episode_over = None
         start = time.perf_counter()
         obs = self._observe()
         self.timing = StepTiming(observe=time.perf_counter() - start)
         return obs, self._info(self._success())
 
     def step(self, action):
-        position, quat, want_open = parse_action(action)
+        if self._episode_over is not None:
+            raise RuntimeError(f"{self.spec_task.id}: {self._episode_over}; call reset() before step()")
+        space = self.action_space
+        position, quat, want_open, clipped = parse_action(action, space.low[:3], space.high[:3])
         target = sapien.Pose(p=position, q=quat)
         timing = StepTiming()
         status, steps, attempts, error = "not planned", 0, 0, self._distance_to(position)
@@ -151,7 +156,9 @@ class KeystepEnv(gymnasium.Env):
         success = self._success()
         info = self._info(success)
         info.update(planner_status=status, position_error=float(error), attempts=attempts,
-                    low_level_steps=steps)
+                    low_level_steps=steps, action_clipped=clipped)
+        if success:  # truncation is Gymnasium's TimeLimit, which sugar_envs.wrappers.EpisodeGuard watches
+            self._episode_over = f"the episode terminated (success) at keystep {self._keystep}"
         return obs, float(success), success, False, info
 
     def render(self):
@@ -173,7 +180,7 @@ class KeystepEnv(gymnasium.Env):
         return self.spec_task.expert(self.task)
 
     def _check_variation(self, variation) -> None:
-        if not (isinstance(variation, (int, np.integer)) and 0 <= variation < self.spec_task.num_variations):
+        if not (is_int(variation) and 0 <= variation < self.spec_task.num_variations):
             raise ValueError(f"{self.spec_task.id}: variation must be an int in "
                              f"[0, {self.spec_task.num_variations}), got {variation!r}")
 

@@ -35,6 +35,16 @@ MAX_INSTRUCTION_LENGTH = 256
 INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " ,.'-"
 
 
+def is_int(value) -> bool:
+    """An int that is not a bool (``True`` is an int to Python, never a count here)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def is_number(value) -> bool:
+    """An int or float that is not a bool."""
+    return is_int(value) or isinstance(value, (float, np.floating))
+
+
 @dataclass(frozen=True)
 class ObservationConfig:
     """How the keystep observation is rendered and fused."""
@@ -57,16 +67,22 @@ class ObservationConfig:
     """SAPIEN shader pack of the cameras (``minimal`` is fastest; ``default`` for nicer pictures)."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.image_size, int) and 16 <= self.image_size <= 2048):
+        if not (is_int(self.image_size) and 16 <= self.image_size <= 2048):
             raise ValueError(f"image_size must be an int in [16, 2048], got {self.image_size!r}")
-        if not (isinstance(self.num_points, int) and self.num_points > 0):
+        if not (is_int(self.num_points) and self.num_points > 0):
             raise ValueError(f"num_points must be a positive int, got {self.num_points!r}")
-        if not (self.voxel_size >= 0 and np.isfinite(self.voxel_size)):
-            raise ValueError(f"voxel_size must be >= 0, got {self.voxel_size!r}")
-        if self.table_margin < 0:
-            raise ValueError(f"table_margin must be >= 0, got {self.table_margin!r}")
+        if not (is_number(self.voxel_size) and self.voxel_size >= 0 and np.isfinite(self.voxel_size)):
+            raise ValueError(f"voxel_size must be a number >= 0 (m), got {self.voxel_size!r}")
+        if not (is_number(self.table_margin) and self.table_margin >= 0):
+            raise ValueError(f"table_margin must be a number >= 0 (m), got {self.table_margin!r}")
+        if self.keep_table not in (None, True, False):
+            raise ValueError(f"keep_table must be None, True or False, got {self.keep_table!r}")
+        corners = (self.workspace_low, self.workspace_high)
+        if not all(isinstance(c, (tuple, list)) and len(c) == 3 and all(map(is_number, c)) for c in corners):
+            raise ValueError(f"workspace_low and workspace_high must be three numbers each (m), got "
+                             f"{self.workspace_low!r}, {self.workspace_high!r}")
         low, high = np.asarray(self.workspace_low, float), np.asarray(self.workspace_high, float)
-        if low.shape != (3,) or high.shape != (3,) or not np.all(low < high):
+        if not np.all(low < high):
             raise ValueError(f"workspace_low {self.workspace_low} must be below workspace_high {self.workspace_high}")
         if self.shader_pack not in ("minimal", "default"):
             raise ValueError(f"shader_pack must be 'minimal' or 'default', got {self.shader_pack!r}")
@@ -86,8 +102,8 @@ class ObservationConfig:
             raise ValueError(f"unknown observation option(s) {unknown}; known: {sorted(known)}")
         values = dict(values)
         for corner in ("workspace_low", "workspace_high"):
-            if corner in values:
-                values[corner] = tuple(float(v) for v in values[corner])
+            if isinstance(values.get(corner), list):
+                values[corner] = tuple(values[corner])
         return cls(**values)
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
-from sugar_envs.observation import ObservationConfig
+from sugar_envs.observation import ObservationConfig, is_int, is_number
 
 ROBOT_MESHES = ("lowpoly", "full")
 """Panda visual meshes: ``lowpoly`` (decimated, fast to render on a CPU) or ``full`` (ManiSkill's own)."""
@@ -36,15 +36,15 @@ class EnvOptions:
     """ManiSkill render backend; None = GPU where an NVIDIA device exists, else CPU."""
 
     def __post_init__(self) -> None:
-        if self.variation is not None and not (isinstance(self.variation, int) and self.variation >= 0):
+        if self.variation is not None and not (is_int(self.variation) and self.variation >= 0):
             raise ValueError(f"variation must be None or an int >= 0, got {self.variation!r}")
         if not isinstance(self.observation, ObservationConfig):
             raise ValueError(f"observation must be an ObservationConfig, got {type(self.observation).__name__}")
         if self.robot_mesh not in ROBOT_MESHES:
             raise ValueError(f"robot_mesh must be one of {list(ROBOT_MESHES)}, got {self.robot_mesh!r}")
-        if not (isinstance(self.max_retries, int) and self.max_retries >= 1):
+        if not (is_int(self.max_retries) and self.max_retries >= 1):
             raise ValueError(f"max_retries must be an int >= 1, got {self.max_retries!r}")
-        if not self.retry_tolerance > 0:
+        if not (is_number(self.retry_tolerance) and self.retry_tolerance > 0):
             raise ValueError(f"retry_tolerance must be > 0, got {self.retry_tolerance!r}")
         if not (isinstance(self.sim_backend, str) and self.sim_backend):
             raise ValueError(f"sim_backend must be a non-empty string, got {self.sim_backend!r}")
@@ -62,6 +62,8 @@ class EnvOptions:
         """Strict: unknown keys (here or in ``observation``) are errors; missing keys take their defaults."""
         if isinstance(values, EnvOptions):
             return values
+        if not isinstance(values, dict):
+            raise ValueError(f"env options must be an EnvOptions or a dict of its fields, got {values!r}")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:

@@ -10,9 +10,31 @@ from __future__ import annotations
 import gymnasium
 import numpy as np
 from gymnasium import spaces
-from gymnasium.wrappers import RescaleAction
+from gymnasium.wrappers import FlattenObservation, RescaleAction
 
 from sugar_envs.options import EnvOptions
+
+
+class EpisodeGuard(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
+    """Refuses ``step`` once the episode has terminated or been truncated, until ``reset``: without it, Gymnasium's
+    ``TimeLimit`` lets a truncated episode go on. ``gymnasium.make`` puts it outside ``TimeLimit`` for every task."""
+
+    def __init__(self, env: gymnasium.Env):
+        gymnasium.utils.RecordConstructorArgs.__init__(self)
+        gymnasium.Wrapper.__init__(self, env)
+        self._over: str | None = None
+
+    def reset(self, **kwargs):
+        self._over = None
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        if self._over is not None:
+            raise RuntimeError(f"{self.spec.id if self.spec else 'env'}: {self._over}; call reset() before step()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            self._over = "the episode terminated" if terminated else "the episode was truncated at its keystep limit"
+        return obs, reward, terminated, truncated, info
 
 
 class SB3Observation(gymnasium.ObservationWrapper):
@@ -35,8 +57,13 @@ class SB3Observation(gymnasium.ObservationWrapper):
         return out
 
 
-def make_sb3_env(task_id: str, options: EnvOptions | None = None, **gymnasium_kwargs) -> gymnasium.Env:
-    """``options.make(task_id, **gymnasium_kwargs)`` wrapped for Stable-Baselines3."""
+def make_sb3_env(task_id: str, options: EnvOptions | None = None, flatten: bool = False,
+                 **gymnasium_kwargs) -> gymnasium.Env:
+    """``options.make(task_id, **gymnasium_kwargs)`` wrapped for Stable-Baselines3; ``flatten=True`` turns the
+    observation into one float Box (every entry but the instruction, keys in sorted order), which ``MlpPolicy``
+    takes."""
     env = SB3Observation((options or EnvOptions()).make(task_id, **gymnasium_kwargs))
+    if flatten:
+        env = FlattenObservation(env)
     shape = env.action_space.shape
     return RescaleAction(env, np.full(shape, -1.0, np.float32), np.full(shape, 1.0, np.float32))

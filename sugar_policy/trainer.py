@@ -207,22 +207,15 @@ class Trainer:
         optimizer, scheduler = build_optimizer(model, config.optim, config.steps, self.device, no_decay_names)
         step = 0
         if resume:
-            latest = layout.latest()
-            if latest is None:
-                raise FileNotFoundError(f"nothing to resume: {layout.checkpoints} has no checkpoint yet")
-            load_model(model, str(latest / WEIGHTS_FILE), strict=True)
-            state = torch.load(latest / RunLayout.TRAINER_STATE, map_location="cpu", weights_only=True)
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-            step = state["step"]
-            set_rng_state(state["rng"])
+            step = self._restore(model, optimizer, scheduler)
         trained = DistributedDataParallel(model) if self.world > 1 else model
         sampler = DistributedSampler(dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
                                      seed=config.seed, drop_last=False)
         loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate,
                             num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size * self.world,
                             persistent_workers=config.num_workers > 0)
-        logger = MetricsLogger(layout, objective.metric_names, enabled=self.rank == 0, resume=resume)
+        logger = MetricsLogger(layout, objective.metric_names, enabled=self.rank == 0,
+                               resume_step=step if resume else None)
         bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=self.rank != 0)
         start = time.perf_counter()
         epoch = step // max(1, len(loader))  # a resumed run restarts its current epoch's (seeded) order
@@ -254,6 +247,25 @@ class Trainer:
         logger.close()
         self._check_ranks_agree(model)
         return layout.step_dir(step)
+
+    def _restore(self, model, optimizer, scheduler) -> int:
+        """Load the latest checkpoint into the model, optimiser, schedule and RNGs; returns its step."""
+        latest = self.layout.latest()
+        if latest is None:
+            raise FileNotFoundError(f"nothing to resume: {self.layout.checkpoints} has no checkpoint yet")
+        try:
+            load_model(model, str(latest / WEIGHTS_FILE), strict=True)
+            state = torch.load(latest / RunLayout.TRAINER_STATE, map_location="cpu", weights_only=True)
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            set_rng_state(state["rng"])
+        except Exception as error:  # any unreadable file: say which, and what is left to resume from
+            others = [p.name for p in self.layout.intact_checkpoints() if p != latest]
+            hint = (f"; to resume from an earlier one, write its name into {self.layout.checkpoints / 'latest'} "
+                    f"(candidates: {', '.join(others)})" if others else "; no other checkpoint is left")
+            raise RuntimeError(f"checkpoint {latest} is unreadable ({type(error).__name__}: {error}){hint}") \
+                from error
+        return state["step"]
 
     def _out_of_time(self, start: float) -> bool:
         budget = self.config.minutes
@@ -287,9 +299,13 @@ class Trainer:
 
 
 class MetricsLogger:
-    """``metrics.csv`` (step, the objective's scalars, grad_norm, lr, seconds) and TensorBoard, on rank 0."""
+    """``metrics.csv`` (step, the objective's scalars, grad_norm, lr, seconds) and TensorBoard, on rank 0.
 
-    def __init__(self, layout: RunLayout, metric_names: tuple[str, ...], enabled: bool, resume: bool):
+    Resuming from step S drops the rows (and TensorBoard points) logged after S by the interrupted run, which the
+    resumed run logs again."""
+
+    def __init__(self, layout: RunLayout, metric_names: tuple[str, ...], enabled: bool,
+                 resume_step: int | None = None):
         self.enabled = enabled
         self.columns = ("step", *metric_names, "grad_norm", "lr", "seconds")
         self.start = time.perf_counter()
@@ -298,11 +314,18 @@ class MetricsLogger:
         from torch.utils.tensorboard import SummaryWriter
 
         path = layout.metrics
-        self._csv_handle = open(path, "a" if resume and path.exists() else "w", newline="")  # noqa: SIM115
+        kept = []
+        if resume_step is not None and path.exists():
+            with open(path, newline="") as handle:
+                kept = [row for row in list(csv.reader(handle))[1:] if row and int(row[0]) <= resume_step]
+        tmp = path.with_name(f".{path.name}.tmp")  # the kept rows replace the file in one rename
+        with open(tmp, "w", newline="") as handle:
+            csv.writer(handle).writerows([self.columns, *kept])
+        tmp.replace(path)
+        self._csv_handle = open(path, "a", newline="")  # noqa: SIM115  (closed in close())
         self._csv = csv.writer(self._csv_handle)
-        if self._csv_handle.tell() == 0:
-            self._csv.writerow(self.columns)
-        self._tb = SummaryWriter(str(layout.tensorboard))
+        purge = None if resume_step is None else resume_step + 1
+        self._tb = SummaryWriter(str(layout.tensorboard), purge_step=purge)
 
     def log(self, step: int, scalars: dict) -> None:
         if not self.enabled:

@@ -77,6 +77,8 @@ class CollectConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.max_failures is not None and self.max_failures < 0:
+            raise ValueError(f"max_failures must be >= 0 (or None for max(10, demos)), got {self.max_failures}")
         if self.env.variation != EnvOptions.variation:
             raise ValueError("collect sets each episode's variation from --variations; leave the env's "
                              f"default variation at {EnvOptions.variation}")

@@ -56,6 +56,8 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
 def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, variations: list[int],
                   record: int = 0, out: Path | None = None, commit: str = "unknown") -> dict:
     """Run ``episodes`` closed-loop episodes of ``task_id`` in the env options the policy was trained with."""
+    if episodes < 1 or record < 0:
+        raise ValueError(f"episodes must be >= 1 and record >= 0, got {episodes}, {record}")
     env = policy.env_options.make(task_id, render_mode="rgb_array" if record else None)
     results = []
     for i in range(episodes):

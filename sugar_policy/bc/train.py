@@ -23,7 +23,7 @@ from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
-from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
+from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, resolve_policy_dir
 from sugar_policy.model.text import build_text_encoder
 from sugar_policy.strict import reject_unknown_keys
 from sugar_policy.trainer import Trainer, TrainerConfig, broadcast, init_distributed
@@ -142,41 +142,61 @@ class BehaviourCloning:
         return loss.total, loss.scalars()
 
 
-def check_resumable(layout: RunLayout, config: TrainConfig, resume: bool) -> None:
+def check_resumable(layout: RunLayout, config: TrainConfig, resume: bool) -> bool:
+    """Whether to continue the run in ``layout`` (True) or start it afresh (False); raises when neither fits.
+
+    A run killed before its first checkpoint starts afresh, with or without ``resume``. A resumed run must have the
+    saved config except for ``RESUMABLE_CHANGES`` and ``out`` (a moved or copied run resumes where it is now).
+    """
+    if not layout.config.exists():
+        if resume:
+            raise FileNotFoundError(f"nothing to resume: {layout.root} holds no run ({RunLayout.CONFIG})")
+        return False
+    latest = layout.latest()
+    if latest is None:
+        tqdm.write(f"{layout.root} holds no checkpoint yet (killed before its first one?): starting it afresh")
+        return False
     if not resume:
-        if layout.config.exists():
-            raise FileExistsError(f"{layout.root} already holds a run; use --resume or another --out")
-        return
+        raise FileExistsError(f"{layout.root} already holds a run (latest checkpoint {latest.name}); use --resume "
+                              "or another --out")
     saved = load_run_config(layout.root)[0]
-    allowed = replace(saved, trainer=replace(saved.trainer, **{k: getattr(config.trainer, k)
-                                                               for k in RESUMABLE_CHANGES}))
+    allowed = replace(saved, out=config.out, trainer=replace(saved.trainer, **{k: getattr(config.trainer, k)
+                                                                                for k in RESUMABLE_CHANGES}))
     if allowed != config:
         raise ValueError(f"--resume with a config that differs from {layout.config} (only "
                          f"{', '.join(RESUMABLE_CHANGES)} may change): {config_differences(allowed, config)}")
+    return True
 
 
 def train(config: TrainConfig, resume: bool = False) -> Path:
-    """Train (or resume) a run on the demos in ``config.data``; returns the last checkpoint directory."""
+    """Train (or resume) a run on the demos in ``config.data``; returns the last checkpoint directory.
+
+    Every check (demos, init weights, text encoder, an existing run) runs before the run directory is written.
+    """
     if config.data is None:
         raise ValueError("TrainConfig.data is None: collect the demos first (sugar-bc collect, or sugar-bc train "
                          "without --data, which collects into the cache)")
     rank, world = init_distributed()
     layout = RunLayout(config.out)
-    check_resumable(layout, config, resume)
+    resume = check_resumable(layout, config, resume)
+    if config.init is not None:
+        resolve_policy_dir(config.init)
     trainer = Trainer(config.trainer, layout, rank, world)
     env_options = broadcast(demo_env_options(config.data, config.tasks) if rank == 0 else None, world)
     # built before seeding, as the text encoder's own loading may draw random numbers
     text_encoder = build_text_encoder(config.text)
     model_config = replace(PRESETS[config.preset], text_dim=text_encoder.feature_dim)
+    dataset = KeystepDataset(config.data, config.tasks, num_points=model_config.num_points, train=True,
+                             seed=config.trainer.seed, max_demos=config.demos, env_options=env_options,
+                             grouping=(model_config.num_groups, model_config.group_size),
+                             yaw_augmentation=config.yaw_augmentation)
     if rank == 0:
+        if not resume and layout.root.exists():
+            layout.clear_unfinished()
         layout.root.mkdir(parents=True, exist_ok=True)
         save_run_config(layout, config, model_config, env_options)
 
     def build() -> tuple[KeystepDataset, SugarPolicy]:
-        dataset = KeystepDataset(config.data, config.tasks, num_points=model_config.num_points, train=True,
-                                 seed=config.trainer.seed, max_demos=config.demos, env_options=env_options,
-                                 grouping=(model_config.num_groups, model_config.group_size),
-                                 yaw_augmentation=config.yaw_augmentation)
         policy = SugarPolicy(model_config, config.text, env_options, config.tasks)
         policy.attach_text_encoder(text_encoder)
         if config.init is not None and not resume:

@@ -83,6 +83,23 @@ class RunLayout:
         tmp.write_text(step_dir.name + "\n")
         tmp.replace(self.checkpoints / "latest")
 
+    def intact_checkpoints(self) -> list[Path]:
+        """Complete checkpoint directories (weights and policy file present), oldest first."""
+        if not self.checkpoints.exists():
+            return []
+        return sorted(p for p in self.checkpoints.glob("step_*")
+                      if (p / POLICY_FILE).exists() and (p / WEIGHTS_FILE).exists()
+                      and (p / self.TRAINER_STATE).exists())
+
+    def clear_unfinished(self) -> None:
+        """Remove what a run killed before its first checkpoint left (metrics, events, partial checkpoints)."""
+        if self.latest() is not None:
+            raise FileExistsError(f"{self.root} holds checkpoints; it is not an unfinished run")
+        for path in (self.metrics, self.root / "init_report.json", self.root / "ddp_sync.json"):
+            path.unlink(missing_ok=True)
+        for folder in (self.tensorboard, self.checkpoints):
+            shutil.rmtree(folder, ignore_errors=True)
+
     def is_legacy(self) -> bool:
         return (self.checkpoints / LEGACY_CHECKPOINT).exists() and not (self.checkpoints / "latest").exists()
 

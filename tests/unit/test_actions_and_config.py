@@ -6,9 +6,19 @@ from sugar_envs.observation import ObservationConfig, observation_space
 
 
 def test_action_quaternion_is_normalised():
-    position, quat, open_ = parse_action([0.1, 0.2, 0.3, 0, 2, 0, 0, 0.7])
+    position, quat, open_, clipped = parse_action([0.1, 0.2, 0.3, 0, 2, 0, 0, 0.7])
     assert np.allclose(position, [0.1, 0.2, 0.3]) and np.allclose(quat, [0, 1, 0, 0]) and open_ is True
-    assert parse_action([0, 0, 0, 1, 0, 0, 0, 0.49])[2] is False
+    assert parse_action([0, 0, 0, 1, 0, 0, 0, 0.49])[2] is False and clipped is False
+
+
+def test_positions_and_openness_outside_the_space_are_clipped_and_flagged():
+    low, high = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 1.0])
+    position, _, open_, clipped = parse_action([2.0, -0.5, -0.2, 1, 0, 0, 0, 0.2], low, high)
+    assert position.tolist() == [1.0, -0.5, 0.0] and clipped is True and open_ is False
+    _, _, open_, clipped = parse_action([0, 0, 0.5, 1, 0, 0, 0, 1.3], low, high)
+    assert clipped is True and open_ is True
+    position, _, _, clipped = parse_action([0.3, 0.2, 0.1, 1, 0, 0, 0, 1.0], low, high)
+    assert position.tolist() == [0.3, 0.2, 0.1] and clipped is False
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -26,7 +36,7 @@ def test_bad_actions_raise_with_a_reason(bad, message):
 def test_keystep_layout_is_what_parse_action_reads():
     k = keystep([1, 2, 3], [0, 1, 0, 0], gripper_open=False)
     assert k.dtype == np.float32 and k.tolist() == [1, 2, 3, 0, 1, 0, 0, 0]
-    position, quat, open_ = parse_action(keystep([0.1, 0.2, 0.3], [0, 0, 0, 3], gripper_open=True))
+    position, quat, open_, _ = parse_action(keystep([0.1, 0.2, 0.3], [0, 0, 0, 3], gripper_open=True))
     assert np.allclose(position, [0.1, 0.2, 0.3]) and np.allclose(quat, [0, 0, 0, 1]) and open_ is True
 
 

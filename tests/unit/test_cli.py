@@ -79,4 +79,8 @@ def test_bad_values_are_errors_with_the_field_named(capsys):
     assert "steps must be >= 1, got 0" in capsys.readouterr().err
     assert main(["train", "--tasks", "NoSuchTask-v0", "--out", "x", "--data", "d"]) == 2
     assert "unknown task" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", "run", "--episodes", "0"]) == 2
+    assert "episodes must be >= 1" in capsys.readouterr().err
+    assert main(["collect", "--tasks", "all", "--out", "d", "--max-failures", "-1"]) == 2
+    assert "max_failures must be >= 0" in capsys.readouterr().err
     assert main(["nonsense"]) == 2 and set(COMMANDS) <= set(capsys.readouterr().err.split())

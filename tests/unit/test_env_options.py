@@ -34,3 +34,17 @@ def test_replace_changes_one_field_and_merges_observation_fields():
     changed = options.replace(robot_mesh="full", observation={"image_size": 64})
     assert changed.robot_mesh == "full" and changed.observation == ObservationConfig(num_points=2048, image_size=64)
     assert options.robot_mesh == "lowpoly"  # frozen: the original is unchanged
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"observation": {"voxel_size": "a"}}, "voxel_size must be a number"),
+    ({"observation": {"num_points": True}}, "num_points must be a positive int"),
+    ({"observation": {"workspace_low": [0, "x", 0]}}, "three numbers"),
+    ({"observation": {"keep_table": "yes"}}, "keep_table"),
+    ({"observation": [1, 2]}, "observation must be an ObservationConfig"),
+    ({"variation": True}, "variation must be None or an int"),
+    ({"max_retries": 2.5}, "max_retries"),
+])
+def test_wrong_types_are_value_errors_that_name_the_option(bad, message):
+    with pytest.raises(ValueError, match=message):
+        EnvOptions.from_dict(bad)
