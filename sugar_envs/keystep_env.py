@@ -9,6 +9,7 @@ described in ``sugar_envs.observation``; docs/environment.md has the whole contr
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
@@ -33,6 +34,26 @@ GRIPPER_STEPS = 8
 """Control steps (20 Hz) given to the gripper to open or close."""
 SETTLE_STEPS = 10
 """Extra control steps holding the last waypoint until the arm is still."""
+
+
+class _SimulatorProcess:
+    """Whether this process started a simulator, and whether it is a fork of one that had (SAPIEN's render device
+    does not survive a fork: the child hangs on first use)."""
+
+    def __init__(self):
+        self.forked_after_start = False
+        self._watching = False
+
+    def started(self) -> None:
+        if not self._watching:
+            os.register_at_fork(after_in_child=self._mark_child)
+            self._watching = True
+
+    def _mark_child(self) -> None:
+        self.forked_after_start = True
+
+
+_process = _SimulatorProcess()
 
 
 @dataclass
@@ -73,23 +94,7 @@ class KeystepEnv(gymnasium.Env):
         self.retry_tolerance = options.retry_tolerance
         self.render_mode = render_mode
         self.keep_table = self.spec_task.keep_table if self.config.keep_table is None else self.config.keep_table
-        self.task = self.spec_task.env_cls(
-            obs_mode="none", reward_mode="none", control_mode="pd_joint_pos",
-            robot_uids=ROBOT_UIDS[options.robot_mesh], image_size=self.config.image_size,
-            shader_pack=self.config.shader_pack,
-            sensor_configs=dict(width=self.config.image_size, height=self.config.image_size,
-                                shader_pack=self.config.shader_pack),
-            sim_backend=options.sim_backend,
-            render_backend=options.render_backend or ("gpu" if has_nvidia_device() else "cpu"),
-        )
-        robot = self.task.agent.robot
-        self.planner = ArmPlanner(
-            urdf=self.task.agent.urdf_path,
-            link_names=[link.get_name() for link in robot.get_links()],
-            joint_names=[joint.get_name() for joint in robot.get_active_joints()],
-            base_pose=robot.pose.sp,
-            time_step=self.task.control_timestep,
-        )
+        self._task = self._planner = None  # built on first use (see ``task``)
         self.observation_space = observation_space(self.config)
         self.action_space = spaces.Box(
             low=np.array([*self.config.workspace_low, -1, -1, -1, -1, 0], np.float32),
@@ -167,7 +172,51 @@ class KeystepEnv(gymnasium.Env):
         return np.concatenate([self._images[uid] for uid in CAMERA_UIDS], axis=1)
 
     def close(self):
-        self.task.close()
+        if self._task is not None:
+            self._task.close()
+            self._task = self._planner = None
+
+    def start_simulator(self) -> None:
+        """Build the simulator now (otherwise the first reset does), e.g. to keep its cost out of a timing."""
+        if self._task is None:
+            self._build_simulation()
+
+    @property
+    def task(self):
+        """The ManiSkill task env, built on first use: an env that is only made (for example the one Gymnasium's
+        AsyncVectorEnv makes in the parent to read the spaces) starts no simulator, so the workers it forks can."""
+        self.start_simulator()
+        return self._task
+
+    @property
+    def planner(self) -> ArmPlanner:
+        self.start_simulator()
+        return self._planner
+
+    def _build_simulation(self) -> None:
+        if _process.forked_after_start:
+            raise RuntimeError(
+                "this process was forked from one that had already started a SAPIEN simulation, which hangs; make "
+                "vector envs with gymnasium.make_vec(..., vector_kwargs={'context': 'spawn'}), or before any env of "
+                "this process has been reset")
+        _process.started()
+        options, config = self.options, self.config
+        self._task = self.spec_task.env_cls(
+            obs_mode="none", reward_mode="none", control_mode="pd_joint_pos",
+            robot_uids=ROBOT_UIDS[options.robot_mesh], image_size=config.image_size,
+            shader_pack=config.shader_pack,
+            sensor_configs=dict(width=config.image_size, height=config.image_size, shader_pack=config.shader_pack),
+            sim_backend=options.sim_backend,
+            render_backend=options.render_backend or ("gpu" if has_nvidia_device() else "cpu"),
+        )
+        robot = self._task.agent.robot
+        self._planner = ArmPlanner(
+            urdf=self._task.agent.urdf_path,
+            link_names=[link.get_name() for link in robot.get_links()],
+            joint_names=[joint.get_name() for joint in robot.get_active_joints()],
+            base_pose=robot.pose.sp,
+            time_step=self._task.control_timestep,
+        )
 
     # ------------------------------------------------------------------ helpers
     @property

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector.utils import read_from_shared_memory
 
 MAX_KEYSTEPS = 1000
 """Upper bound of the ``keystep`` entry (the episode limit itself comes from the Gymnasium registration)."""
@@ -123,8 +124,56 @@ def observation_space(config: ObservationConfig) -> spaces.Dict:
             ),
             "gripper_open": spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32),
             "keystep": spaces.Box(0, MAX_KEYSTEPS, shape=(1,), dtype=np.int32),
-            "instruction": spaces.Text(
+            "instruction": InstructionText(
                 max_length=MAX_INSTRUCTION_LENGTH, min_length=1, charset=INSTRUCTION_CHARSET
             ),
         }
     )
+
+
+class InstructionText(spaces.Text):
+    """Gymnasium's Text space for the instruction, whose shared memory Gymnasium's AsyncVectorEnv reads live.
+
+    AsyncVectorEnv decodes its observation buffers once, when it is made; for array spaces that gives views that
+    follow the workers' writes, for a Text space a fixed tuple of strings (all 'a': the empty buffer). Registering
+    a reader for this space (Gymnasium's extension point for spaces) makes it decode on every access instead."""
+
+
+class LiveInstructions(tuple):
+    """The instructions in an AsyncVectorEnv's shared memory, decoded whenever they are read."""
+
+    def __new__(cls, space: InstructionText, memory, n: int):
+        live = super().__new__(cls)
+        live._space, live._memory, live._n = space, memory, n
+        return live
+
+    def decoded(self) -> tuple[str, ...]:
+        rows = np.frombuffer(self._memory.get_obj(), dtype=np.int32).reshape(self._n, self._space.max_length)
+        characters, count = self._space.character_list, len(self._space.character_set)
+        return tuple("".join(characters[i] for i in row if i < count) for row in rows)
+
+    def __getitem__(self, index):
+        return self.decoded()[index]
+
+    def __iter__(self):
+        return iter(self.decoded())
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __eq__(self, other) -> bool:
+        return self.decoded() == tuple(other)
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        return repr(self.decoded())
+
+    def __deepcopy__(self, memo) -> tuple[str, ...]:
+        return self.decoded()
+
+
+@read_from_shared_memory.register(InstructionText)
+def _read_live_instructions(space: InstructionText, shared_memory, n: int = 1) -> LiveInstructions:
+    return LiveInstructions(space, shared_memory, n)
+

@@ -138,7 +138,7 @@ def record_episode(task_id: str, seed: int, variation: int, env_options: EnvOpti
 
 def _attempt(task_id: str, seed: int, variation: int, env_options: EnvOptions, out: str, metadata: dict):
     """Worker job: record one episode and write its part file; returns (seed, succeeded, seconds)."""
-    _env(task_id, env_options)  # env creation is not part of the time per demo
+    _env(task_id, env_options).unwrapped.start_simulator()  # not part of the time per demo
     start = time.perf_counter()
     episode = record_episode(task_id, seed, variation, env_options)
     if episode is not None:
