@@ -36,8 +36,16 @@ def voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
     """Indices (sorted) of the first point falling in each occupied voxel of edge ``voxel_size``."""
     if voxel_size <= 0:
         return np.arange(len(xyz))
+    if len(xyz) == 0:
+        return np.zeros(0, np.int64)
     keys = np.floor(xyz / voxel_size).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    keys -= keys.min(axis=0)
+    extent = keys.max(axis=0) + 1
+    if np.prod(extent.astype(np.float64)) >= 2.0**62:  # too many voxels to number in one int64
+        _, first = np.unique(keys, axis=0, return_index=True)
+    else:  # one int64 per voxel: np.unique on a flat array is ~8x faster than on rows, same first indices
+        packed = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
+        _, first = np.unique(packed, return_index=True)
     return np.sort(first)
 
 

@@ -74,3 +74,16 @@ def test_mismatched_inputs_raise():
     with pytest.raises(ValueError, match="mismatched"):
         fuse_points(np.zeros((3, 3)), np.zeros((2, 3), np.uint8), np.ones(3, np.int32), **BOX, num_points=2,
                     voxel_size=0, keep_table=True, table_margin=0, rng=np.random.default_rng(0))
+
+
+def test_packed_voxel_keys_keep_the_first_point_of_each_voxel_like_row_unique():
+    rng = np.random.default_rng(0)
+    for scale, count in ((0.6, 30_000), (5.0, 2_000), (0.01, 500)):
+        xyz = rng.uniform(-scale, scale, (count, 3))
+        xyz = np.concatenate([xyz, xyz[rng.integers(count, size=count // 3)]])  # repeated points
+        keys = np.floor(xyz / 0.005).astype(np.int64)
+        reference = np.sort(np.unique(keys, axis=0, return_index=True)[1])
+        assert np.array_equal(voxel_first_indices(xyz, 0.005), reference)
+    huge = np.array([[0.0, 0.0, 0.0], [1e12, 1e12, 1e12], [0.0, 0.0, 0.001]])  # too many voxels to pack
+    assert voxel_first_indices(huge, 0.005).tolist() == [0, 1]
+    assert voxel_first_indices(np.zeros((0, 3)), 0.005).tolist() == []
