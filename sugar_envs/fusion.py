@@ -32,20 +32,27 @@ def crop_mask(xyz: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     return np.all((xyz >= low) & (xyz <= high), axis=1)
 
 
-def voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Indices (sorted) of the first point falling in each occupied voxel of edge ``voxel_size``."""
+def voxel_first_indices_by_rows(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """``voxel_first_indices`` through ``np.unique`` over (M, 3) rows of voxel keys: the earlier implementation,
+    kept as the fallback for boxes too large to number and as the reference the tests and benchmark compare to."""
     if voxel_size <= 0:
         return np.arange(len(xyz))
-    if len(xyz) == 0:
-        return np.zeros(0, np.int64)
+    _, first = np.unique(np.floor(xyz / voxel_size).astype(np.int64), axis=0, return_index=True)
+    return np.sort(first)
+
+
+def voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Indices (sorted) of the first point falling in each occupied voxel of edge ``voxel_size``."""
+    if voxel_size <= 0 or len(xyz) == 0:
+        return np.arange(len(xyz))
     keys = np.floor(xyz / voxel_size).astype(np.int64)
     keys -= keys.min(axis=0)
     extent = keys.max(axis=0) + 1
     if np.prod(extent.astype(np.float64)) >= 2.0**62:  # too many voxels to number in one int64
-        _, first = np.unique(keys, axis=0, return_index=True)
-    else:  # one int64 per voxel: np.unique on a flat array is ~8x faster than on rows, same first indices
-        packed = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-        _, first = np.unique(packed, return_index=True)
+        return voxel_first_indices_by_rows(xyz, voxel_size)
+    # one int64 per voxel: np.unique on a flat array is ~4x faster than on rows and keeps the same first indices
+    packed = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
+    _, first = np.unique(packed, return_index=True)
     return np.sort(first)
 
 
@@ -71,15 +78,17 @@ def fuse_points(
     keep_table: bool,
     table_margin: float,
     rng: np.random.Generator,
+    voxel_indices=voxel_first_indices,
 ) -> FusedCloud:
-    """Fuse raw camera points (M, 3) world xyz, (M, 3) uint8 rgb, (M,) segmentation (0 = no geometry)."""
+    """Fuse raw camera points (M, 3) world xyz, (M, 3) uint8 rgb, (M,) segmentation (0 = no geometry);
+    ``voxel_indices(xyz, voxel_size)`` picks the point kept per voxel (a reference can be passed to compare)."""
     if not (len(xyz) == len(rgb) == len(segmentation)):
         raise ValueError(f"mismatched inputs: {len(xyz)} xyz, {len(rgb)} rgb, {len(segmentation)} ids")
     keep = (segmentation != 0) & crop_mask(xyz, np.asarray(workspace_low), np.asarray(workspace_high))
     if not keep_table:
         keep &= xyz[:, 2] > TABLE_TOP_Z + table_margin
     xyz, rgb, segmentation = xyz[keep], rgb[keep], segmentation[keep]
-    voxels = voxel_first_indices(xyz, voxel_size)
+    voxels = voxel_indices(xyz, voxel_size)
     xyz, rgb, segmentation = xyz[voxels], rgb[voxels], segmentation[voxels]
     pick = sample_fixed(len(xyz), num_points, rng)
     return FusedCloud(

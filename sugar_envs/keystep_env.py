@@ -282,7 +282,9 @@ class KeystepEnv(gymnasium.Env):
             "instruction": self.task.instructions()[0],
         }
 
-    def _capture_cloud(self) -> FusedCloud:
+    def camera_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render the three cameras and return their raw points, before fusion: world xyz (M, 3) float64, rgb
+        (M, 3) uint8 and segmentation ids (M,) int32 (0 = no geometry)."""
         task = self.task
         task.scene.update_render(update_sensors=True, update_human_render_cameras=False)
         xyz, rgb, seg = [], [], []
@@ -300,10 +302,18 @@ class KeystepEnv(gymnasium.Env):
             seg.append(images["segmentation"][0].cpu().numpy().reshape(-1).astype(np.int32))
             if self.render_mode == "rgb_array":
                 self._images[uid] = colour
-        rng = np.random.default_rng([self._episode_seed, self._keystep])
+        return np.concatenate(xyz), np.concatenate(rgb), np.concatenate(seg)
+
+    def fuse(self, xyz: np.ndarray, rgb: np.ndarray, segmentation: np.ndarray, **fusion) -> FusedCloud:
+        """The observation cloud of raw camera points, with this env's options and the keystep's sampling seed
+        (``fusion`` goes to ``fuse_points``: the benchmark passes a reference voxel selection)."""
         return fuse_points(
-            np.concatenate(xyz), np.concatenate(rgb), np.concatenate(seg),
+            xyz, rgb, segmentation,
             workspace_low=np.asarray(self.config.workspace_low), workspace_high=np.asarray(self.config.workspace_high),
             num_points=self.config.num_points, voxel_size=self.config.voxel_size, keep_table=self.keep_table,
-            table_margin=self.config.table_margin, rng=rng,
+            table_margin=self.config.table_margin, rng=np.random.default_rng([self._episode_seed, self._keystep]),
+            **fusion,
         )
+
+    def _capture_cloud(self) -> FusedCloud:
+        return self.fuse(*self.camera_points())

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sugar_envs.fusion import crop_mask, fuse_points, sample_fixed, voxel_first_indices
+from sugar_envs.fusion import crop_mask, fuse_points, sample_fixed, voxel_first_indices, voxel_first_indices_by_rows
 
 BOX = dict(workspace_low=np.array([-1.0, -1.0, -0.1]), workspace_high=np.array([1.0, 1.0, 1.0]))
 
@@ -81,9 +81,7 @@ def test_packed_voxel_keys_keep_the_first_point_of_each_voxel_like_row_unique():
     for scale, count in ((0.6, 30_000), (5.0, 2_000), (0.01, 500)):
         xyz = rng.uniform(-scale, scale, (count, 3))
         xyz = np.concatenate([xyz, xyz[rng.integers(count, size=count // 3)]])  # repeated points
-        keys = np.floor(xyz / 0.005).astype(np.int64)
-        reference = np.sort(np.unique(keys, axis=0, return_index=True)[1])
-        assert np.array_equal(voxel_first_indices(xyz, 0.005), reference)
+        assert np.array_equal(voxel_first_indices(xyz, 0.005), voxel_first_indices_by_rows(xyz, 0.005))
     huge = np.array([[0.0, 0.0, 0.0], [1e12, 1e12, 1e12], [0.0, 0.0, 0.001]])  # too many voxels to pack
     assert voxel_first_indices(huge, 0.005).tolist() == [0, 1]
     assert voxel_first_indices(np.zeros((0, 3)), 0.005).tolist() == []
