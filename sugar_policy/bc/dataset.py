@@ -74,7 +74,8 @@ class KeystepDataset(Dataset):
             train: sample paraphrases and re-sample points at random (else first paraphrase, fixed sampling).
             seed: base seed of the per-sample random generator.
             max_demos: use only the first ``max_demos`` episodes (by seed) of each task.
-            env_options: if given, files recorded with other env options are refused.
+            env_options: if given, files recorded with other env options are refused; if not, every file must have
+                the first one's. Either way ``self.env_options`` holds them.
             grouping: (num_groups, group_size) to add the model's FPS/kNN grouping to each sample.
             yaw_augmentation: when training, turn each sample's scene by a uniform angle in [-a, a] (rad) about
                 the vertical axis through its centre (cloud, gripper state and target together).
@@ -93,12 +94,15 @@ class KeystepDataset(Dataset):
         self.episode_task: list[int] = []
         for task_index, task_id in enumerate(self.tasks):
             with DemoFile(demo_path(directory, task_id), task_id=task_id, env_options=env_options) as demo:
+                env_options = demo.env_options  # the next files must match it
                 seeds = demo.seeds[:max_demos] if max_demos is not None else demo.seeds
                 if max_demos is not None and len(seeds) < max_demos:
                     raise ValueError(f"{demo.path} has {len(seeds)} demos, {max_demos} asked for")
                 for seed_ in seeds:
                     self.episodes.append(demo.episode(seed_))
                     self.episode_task.append(task_index)
+        self.env_options: EnvOptions = env_options
+        """The env options every file was recorded with."""
         self.items = [_Item(e, t) for e, episode in enumerate(self.episodes) for t in range(episode.num_keysteps)]
 
     def set_epoch(self, epoch: int) -> None:

@@ -19,14 +19,13 @@ from tqdm import tqdm
 from sugar_envs.files import write_json_atomic
 from sugar_envs.options import EnvOptions
 from sugar_policy.bc.dataset import KeystepDataset
-from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, resolve_policy_dir
 from sugar_policy.model.text import build_text_encoder
 from sugar_policy.strict import reject_unknown_keys
-from sugar_policy.trainer import Trainer, TrainerConfig, broadcast, init_distributed
+from sugar_policy.trainer import Trainer, TrainerConfig, init_distributed
 
 NO_DECAY = frozenset({"act_token", "prompt_pos", "text_pos", "open_embed.weight"})
 """Learned tokens and embeddings of the policy, which like biases and norms get no weight decay."""
@@ -107,17 +106,6 @@ def load_run_config(run_dir: str | Path) -> tuple[TrainConfig, ModelConfig, EnvO
             EnvOptions.from_dict(payload["env_options"]))
 
 
-def demo_env_options(data: str | Path, tasks: tuple[str, ...]) -> EnvOptions:
-    """The env options the demo files of ``tasks`` in ``data`` were recorded with (the same for all)."""
-    options = None
-    for task in tasks:
-        with DemoFile(demo_path(data, task), task_id=task) as demo:
-            if options is not None and demo.env_options != options:
-                raise ValueError(f"{demo.path} was recorded with other env options than the other tasks")
-            options = demo.env_options
-    return options
-
-
 def config_differences(saved: TrainConfig, asked: TrainConfig) -> dict:
     """Fields (dotted names) whose values differ: {name: (saved, asked)}."""
     def flat(values: dict, prefix: str = "") -> dict:
@@ -182,14 +170,14 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     if config.init is not None:
         resolve_policy_dir(config.init)
     trainer = Trainer(config.trainer, layout, rank, world)
-    env_options = broadcast(demo_env_options(config.data, config.tasks) if rank == 0 else None, world)
     # built before seeding, as the text encoder's own loading may draw random numbers
     text_encoder = build_text_encoder(config.text)
     model_config = replace(PRESETS[config.preset], text_dim=text_encoder.feature_dim)
     dataset = KeystepDataset(config.data, config.tasks, num_points=model_config.num_points, train=True,
-                             seed=config.trainer.seed, max_demos=config.demos, env_options=env_options,
+                             seed=config.trainer.seed, max_demos=config.demos,
                              grouping=(model_config.num_groups, model_config.group_size),
                              yaw_augmentation=config.yaw_augmentation)
+    env_options = dataset.env_options
     if rank == 0:
         if not resume and layout.root.exists():
             layout.clear_unfinished()

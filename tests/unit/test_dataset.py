@@ -102,3 +102,13 @@ def test_augmented_training_samples_keep_the_target_on_the_same_point(demo_dir):
     assert torch.allclose(dist_a, dist_b, atol=1e-4) and not torch.allclose(world_a, world_b)
     with pytest.raises(ValueError, match="yaw_augmentation"):
         KeystepDataset(demo_dir, [TASK], yaw_augmentation=4.0)
+
+
+def test_every_task_file_must_share_the_first_ones_env_options(demo_dir):
+    assert KeystepDataset(demo_dir, [TASK]).env_options == OPTIONS
+    other = "SugarReachTarget-v0"
+    meta = file_metadata(other, OPTIONS.replace(robot_mesh="full"), "0.1.0", "abc")
+    write_part(demo_dir, other, meta, make_episode(0, steps=1, n=16))
+    consolidate(demo_dir, other, meta)
+    with pytest.raises(ValueError, match="recorded with other env options"):
+        KeystepDataset(demo_dir, [TASK, other])
