@@ -16,8 +16,9 @@ from sugar_envs.options import EnvOptions
 
 
 class EpisodeGuard(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
-    """Refuses ``step`` once the episode has terminated or been truncated, until ``reset``: without it, Gymnasium's
-    ``TimeLimit`` lets a truncated episode go on. ``gymnasium.make`` puts it outside ``TimeLimit`` for every task."""
+    """Refuses ``step`` once the episode has been truncated, until ``reset``: without it, Gymnasium's ``TimeLimit``
+    lets a truncated episode go on (the env refuses a terminated one itself, not knowing the limit).
+    ``gymnasium.make`` puts it outside ``TimeLimit`` for every task."""
 
     def __init__(self, env: gymnasium.Env):
         gymnasium.utils.RecordConstructorArgs.__init__(self)
@@ -32,8 +33,8 @@ class EpisodeGuard(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         if self._over is not None:
             raise RuntimeError(f"{self.spec.id if self.spec else 'env'}: {self._over}; call reset() before step()")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if terminated or truncated:
-            self._over = "the episode terminated" if terminated else "the episode was truncated at its keystep limit"
+        if truncated and not terminated:  # a terminated episode is refused by the env itself
+            self._over = "the episode was truncated at its keystep limit"
         return obs, reward, terminated, truncated, info
 
 
