@@ -206,11 +206,29 @@ COMMANDS = {
 }
 
 
+def recipe_in(args: list[str]) -> str | None:
+    """The value of ``--recipe NAME`` / ``--recipe=NAME`` in ``args`` (the last one), else None."""
+    name = None
+    for i, arg in enumerate(args):
+        if arg == "--recipe" and i + 1 < len(args):
+            name = args[i + 1]
+        elif arg.startswith("--recipe="):
+            name = arg.split("=", 1)[1]
+    return name
+
+
 def parse_command(name: str, args: list[str]):
-    """The config of command ``name`` from its arguments (earlier spellings accepted)."""
+    """The config of command ``name`` from its arguments (earlier spellings accepted). ``train --recipe R``
+    takes recipe R's settings as the defaults of every other option (``--help`` then shows them)."""
     config_type = COMMANDS[name][0]
     args = [LEGACY_FLAGS.get(name, {}).get(arg, arg) for arg in args]
-    return tyro.cli(config_type, args=args, prog=f"sugar-bc {name}", description=config_type.__doc__)
+    default = None
+    if name == "train" and recipe_in(args) not in (None, "None"):
+        from sugar_policy.bc.train import recipe_config
+
+        default = TrainCommand(config=recipe_config(recipe_in(args)))
+    return tyro.cli(config_type, args=args, prog=f"sugar-bc {name}", description=config_type.__doc__,
+                    default=default)
 
 
 def main(argv: list[str] | None = None) -> int:

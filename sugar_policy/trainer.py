@@ -25,7 +25,7 @@ import torch
 import torch.distributed as dist
 from safetensors.torch import load_model
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm import tqdm
 
 from sugar_envs.files import write_json_atomic
@@ -80,6 +80,8 @@ class TrainerConfig:
     """Steps between checkpoints (the last step is always saved)."""
     device: str = "auto"
     """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
+    precision: str = "fp32"
+    """``fp32``, or ``bf16``: the forward pass under bfloat16 autocast (weights and optimiser stay fp32)."""
     optim: OptimConfig = field(default_factory=OptimConfig)
     """Optimiser and schedule."""
 
@@ -91,6 +93,8 @@ class TrainerConfig:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
         if self.minutes is not None and self.minutes <= 0:
             raise ValueError(f"minutes must be > 0, got {self.minutes}")
 
@@ -101,6 +105,29 @@ class TrainerConfig:
         if isinstance(values.get("optim"), dict):
             values["optim"] = OptimConfig.from_dict(values["optim"])
         return cls(**values)
+
+
+class WeightedEpochSampler(Sampler[int]):
+    """Per epoch ``len(weights)`` indices drawn with replacement in proportion to ``weights``, from a generator
+    seeded by (seed, epoch), so a resumed run repeats its epoch's order; rank r of W takes draws r, r + W, ..."""
+
+    def __init__(self, weights: torch.Tensor, seed: int, rank: int = 0, world: int = 1):
+        weights = torch.as_tensor(weights, dtype=torch.float64)
+        if weights.ndim != 1 or len(weights) == 0 or bool((weights < 0).any()) or float(weights.sum()) <= 0:
+            raise ValueError("sample weights must be a non-empty 1-d tensor of weights >= 0 with a positive sum")
+        self.weights, self.seed, self.rank, self.world = weights, seed, rank, world
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(range(self.rank, len(self.weights), self.world))
+
+    def __iter__(self):
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        draws = torch.multinomial(self.weights, len(self.weights), replacement=True, generator=generator)
+        return iter(draws[self.rank::self.world].tolist())
 
 
 class Objective(Protocol):
@@ -189,7 +216,9 @@ class Trainer:
         """Seed, ``build()`` the dataset and model, train; returns the last checkpoint directory.
 
         ``save_model(model, directory, step)`` writes the model's part of a checkpoint; ``resume`` continues
-        from ``layout.latest()`` (weights, optimiser, schedule, RNG states, step).
+        from ``layout.latest()`` (weights, optimiser, schedule, RNG states, step). A dataset with a
+        ``sample_weights()`` method that returns a tensor is drawn from in proportion to it
+        (``WeightedEpochSampler``); otherwise (or when it returns None) each epoch is a shuffled pass.
         """
         config, layout = self.config, self.layout
         seed_everything(config.seed)
@@ -200,8 +229,12 @@ class Trainer:
         if resume:
             step = self._restore(model, optimizer, scheduler)
         trained = DistributedDataParallel(model) if self.world > 1 else model
-        sampler = DistributedSampler(dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
-                                     seed=config.seed, drop_last=False)
+        weights = dataset.sample_weights() if hasattr(dataset, "sample_weights") else None
+        if weights is not None:
+            sampler = WeightedEpochSampler(weights, config.seed, self.rank, self.world)
+        else:
+            sampler = DistributedSampler(dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
+                                         seed=config.seed, drop_last=False)
         loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate,
                             num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size * self.world,
                             persistent_workers=config.num_workers > 0)
@@ -217,7 +250,8 @@ class Trainer:
             if hasattr(dataset, "set_epoch"):
                 dataset.set_epoch(epoch)
             for batch in loader:
-                loss, scalars = objective(trained, batch.to(self.device))
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+                    loss, scalars = objective(trained, batch.to(self.device))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)

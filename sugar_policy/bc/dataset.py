@@ -65,7 +65,8 @@ class KeystepDataset(Dataset):
     def __init__(self, directory: str | Path, tasks: list[str] | tuple[str, ...], num_points: int = 4096,
                  train: bool = True, seed: int = 0, max_demos: int | None = None,
                  env_options: EnvOptions | None = None,
-                 grouping: tuple[int, int] | None = None, yaw_augmentation: float = 0.0):
+                 grouping: tuple[int, int] | None = None, yaw_augmentation: float = 0.0,
+                 balance_tasks: bool = False):
         """
         Args:
             directory: demo directory written by ``sugar-bc collect``.
@@ -79,6 +80,8 @@ class KeystepDataset(Dataset):
             grouping: (num_groups, group_size) to add the model's FPS/kNN grouping to each sample.
             yaw_augmentation: when training, turn each sample's scene by a uniform angle in [-a, a] (rad) about
                 the vertical axis through its centre (cloud, gripper state and target together).
+            balance_tasks: ``sample_weights`` gives every task the same share of the draws (else None: every
+                sample equally often, so tasks with more keysteps fill more of each batch).
         """
         if not tasks:
             raise ValueError("tasks must name at least one task")
@@ -88,7 +91,7 @@ class KeystepDataset(Dataset):
         if not 0 <= yaw_augmentation <= np.pi:
             raise ValueError(f"yaw_augmentation must be in [0, pi], got {yaw_augmentation}")
         self.num_points, self.train, self.seed, self.grouping = num_points, train, seed, grouping
-        self.yaw_augmentation = yaw_augmentation
+        self.yaw_augmentation, self.balance_tasks = yaw_augmentation, balance_tasks
         self.epoch = 0
         self.episodes: list[Episode] = []
         self.episode_task: list[int] = []
@@ -104,6 +107,13 @@ class KeystepDataset(Dataset):
         self.env_options: EnvOptions = env_options
         """The env options every file was recorded with."""
         self.items = [_Item(e, t) for e, episode in enumerate(self.episodes) for t in range(episode.num_keysteps)]
+
+    def sample_weights(self) -> torch.Tensor | None:
+        """(len,) draw weights that give each task the same total (with ``balance_tasks``), else None."""
+        if not self.balance_tasks:
+            return None
+        task_of = torch.tensor([self.episode_task[item.episode] for item in self.items])
+        return 1.0 / torch.bincount(task_of).double()[task_of]
 
     def set_epoch(self, epoch: int) -> None:
         """Change the random draws (points, paraphrase) for a new pass over the data."""

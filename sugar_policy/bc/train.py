@@ -57,6 +57,20 @@ class TrainConfig:
     from fitting its targets through the offset with the heatmap off the target."""
     yaw_augmentation: float = 0.0
     """Turn each training scene rigidly by a uniform angle in [-a, a] rad about the vertical (0 = off)."""
+    balance_tasks: bool = False
+    """Draw every task equally often (else every keystep sample equally often, so tasks with more keysteps fill
+    more of each batch)."""
+    position_weight: float = 1.0
+    """Weight of the position MSE (m^2) in the loss (1 = SUGAR's loss)."""
+    heatmap_weight: float = 0.0
+    """Weight of a cross-entropy that pulls the heatmap towards the group centres near the target (0 = SUGAR's
+    loss, which leaves the heatmap unsupervised)."""
+    heatmap_sigma: float = 0.02
+    """Width (m) of the Gaussian around the target position that the heatmap loss aims for."""
+    drop_path: float | None = None
+    """Stochastic-depth rate of the model (None = the preset's)."""
+    recipe: str | None = None
+    """Named recipe (``RECIPES``) whose settings are this run's defaults, each still overridable; recorded."""
     text: TextConfig = field(default_factory=TextConfig)
     """The frozen text encoder."""
     trainer: Annotated[TrainerConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainerConfig)
@@ -73,6 +87,15 @@ class TrainConfig:
             raise ValueError(f"offset_penalty must be >= 0, got {self.offset_penalty}")
         if not 0 <= self.yaw_augmentation <= torch.pi:
             raise ValueError(f"yaw_augmentation must be in [0, pi] rad, got {self.yaw_augmentation}")
+        if not self.position_weight > 0:
+            raise ValueError(f"position_weight must be > 0, got {self.position_weight}")
+        if not (self.heatmap_weight >= 0 and self.heatmap_sigma > 0):
+            raise ValueError(f"heatmap_weight must be >= 0 and heatmap_sigma > 0, got {self.heatmap_weight}, "
+                             f"{self.heatmap_sigma}")
+        if self.recipe is not None and self.recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
+        if self.drop_path is not None and not 0 <= self.drop_path < 1:
+            raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -87,6 +110,33 @@ class TrainConfig:
         if isinstance(values.get("trainer"), dict):
             values["trainer"] = TrainerConfig.from_dict(values["trainer"])
         return cls(**values)
+
+
+RECIPES: dict[str, dict] = {
+    # measured on 10 demos per task of the ten tasks, 2 cores (README, "The ten-task recipe")
+    "multitask-cpu": {"preset": "cpu", "balance_tasks": True,
+                      "trainer": {"steps": 20000, "minutes": 60.0, "optim": {"lr": 3e-4}}},
+}
+"""Named training recipes: ``TrainConfig`` fields (nested as in ``to_dict``) that ``--recipe`` sets as defaults."""
+
+
+def replace_nested(config, changes: dict):
+    """``config`` (a dataclass) with ``changes`` applied; a dict value changes the nested dataclass field-wise."""
+    values = {}
+    for key, value in changes.items():
+        if not hasattr(config, key):
+            raise ValueError(f"{type(config).__name__} has no field {key!r}")
+        values[key] = replace_nested(getattr(config, key), value) if isinstance(value, dict) else value
+    return replace(config, **values)
+
+
+def recipe_config(name: str, **fields) -> TrainConfig:
+    """The ``TrainConfig`` of recipe ``name`` with top-level ``fields`` (``tasks``, ``out``, ``data``, ...) on top;
+    unset ``tasks`` / ``out`` are ``tyro.MISSING`` (required on the command line)."""
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; choose one of {sorted(RECIPES)}")
+    base = TrainConfig(tasks=fields.pop("tasks", tyro.MISSING), out=fields.pop("out", tyro.MISSING), recipe=name)
+    return replace(replace_nested(base, RECIPES[name]), **fields)
 
 
 def save_run_config(layout: RunLayout, train: TrainConfig, model: ModelConfig, env_options: EnvOptions) -> None:
@@ -123,11 +173,23 @@ class BehaviourCloning:
     """SUGAR's keystep loss on a batch of demo samples."""
 
     offset_penalty: float = 0.0
-    metric_names: tuple[str, ...] = ("total", "position", "rotation", "openness", "offset")
+    position_weight: float = 1.0
+    heatmap_weight: float = 0.0
+    heatmap_sigma: float = 0.02
+    metric_names: tuple[str, ...] = ("total", "position", "rotation", "openness", "offset", "heatmap")
 
     def __call__(self, model: torch.nn.Module, batch: PolicyBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        loss = policy_loss(model(batch), batch.target, self.offset_penalty)
+        loss = policy_loss(model(batch), batch.target, self.offset_penalty, self.position_weight,
+                           self.heatmap_weight, self.heatmap_sigma)
         return loss.total, loss.scalars()
+
+
+def model_config_of(config: TrainConfig, text_dim: int) -> ModelConfig:
+    """The preset with the run's overrides and the text encoder's feature size."""
+    overrides = {"text_dim": text_dim}
+    if config.drop_path is not None:
+        overrides["drop_path"] = config.drop_path
+    return replace(PRESETS[config.preset], **overrides)
 
 
 def check_resumable(layout: RunLayout, config: TrainConfig, resume: bool) -> bool:
@@ -172,11 +234,11 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     trainer = Trainer(config.trainer, layout, rank, world)
     # built before seeding, as the text encoder's own loading may draw random numbers
     text_encoder = build_text_encoder(config.text)
-    model_config = replace(PRESETS[config.preset], text_dim=text_encoder.feature_dim)
+    model_config = model_config_of(config, text_encoder.feature_dim)
     dataset = KeystepDataset(config.data, config.tasks, num_points=model_config.num_points, train=True,
                              seed=config.trainer.seed, max_demos=config.demos,
                              grouping=(model_config.num_groups, model_config.group_size),
-                             yaw_augmentation=config.yaw_augmentation)
+                             yaw_augmentation=config.yaw_augmentation, balance_tasks=config.balance_tasks)
     env_options = dataset.env_options
     if rank == 0:
         if not resume and layout.root.exists():
@@ -200,5 +262,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         policy.step = step
         policy.save_pretrained(directory)
 
-    return trainer.fit(build, PolicyBatch.collate, BehaviourCloning(config.offset_penalty), save_model,
+    objective = BehaviourCloning(config.offset_penalty, config.position_weight, config.heatmap_weight,
+                                 config.heatmap_sigma)
+    return trainer.fit(build, PolicyBatch.collate, objective, save_model,
                        resume=resume, no_decay_names=NO_DECAY)

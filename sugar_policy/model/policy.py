@@ -58,6 +58,8 @@ class PolicyOutput:
     """(B, G) attention of the [act] token over the group centres."""
     offset: torch.Tensor | None = None
     """(B, 3) the head's position offset from the heatmap-weighted centre, normalised cloud units."""
+    centres: torch.Tensor | None = None
+    """(B, G, 3) the group centres the heatmap weighs, world frame (m)."""
 
     def action(self) -> torch.Tensor:
         """(B, 8) keystep action: position, quaternion, openness in {0, 1}."""
@@ -163,8 +165,9 @@ class SugarPolicy(nn.Module):
         out = self.head(torch.cat([act, pooled], dim=1))  # B 8
         quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, 5:8]
         position = (anchor + offset) * batch.radius[:, None] + batch.centre
+        centres = encoding.centres * batch.radius[:, None, None] + batch.centre[:, None]
         return PolicyOutput(position=position, quaternion=quaternion, open_logit=open_logit, heatmap=heatmap,
-                            offset=offset)
+                            offset=offset, centres=centres)
 
     # ------------------------------------------------------------------ acting
     def reset(self, seed: int | None = None) -> None:
@@ -207,14 +210,27 @@ class PolicyLoss:
     rotation: torch.Tensor
     openness: torch.Tensor
     offset: torch.Tensor
+    heatmap: torch.Tensor
 
     def scalars(self) -> dict[str, float]:
         return {name: float(getattr(self, name).detach())
-                for name in ("total", "position", "rotation", "openness", "offset")}
+                for name in ("total", "position", "rotation", "openness", "offset", "heatmap")}
 
 
-def policy_loss(output: PolicyOutput, target: torch.Tensor, offset_penalty: float = 0.0) -> PolicyLoss:
+def heatmap_loss(output: PolicyOutput, target_position: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Cross-entropy of the heatmap (B, G) against a Gaussian of width ``sigma`` (m) around the target position
+    (B, 3) over the group centres: it teaches the heatmap where the next keystep is."""
+    squared = ((output.centres - target_position[:, None]) ** 2).sum(-1)  # B G
+    goal = torch.softmax(-squared / (2 * sigma**2), dim=1)
+    return -(goal * output.heatmap.clamp_min(1e-12).log()).sum(1).mean()
+
+
+def policy_loss(output: PolicyOutput, target: torch.Tensor, offset_penalty: float = 0.0,
+                position_weight: float = 1.0, heatmap_weight: float = 0.0, heatmap_sigma: float = 0.02) -> PolicyLoss:
     """SUGAR's loss against target keysteps (B, 8): position MSE (m) + sign-invariant quaternion MSE + BCE.
+
+    ``position_weight`` scales the position term in the total (1 = SUGAR); the reported ``position`` is unscaled.
+    ``heatmap_weight`` > 0 adds that weight times ``heatmap_loss`` (not in SUGAR).
 
     ``offset_penalty`` > 0 adds that weight times the mean squared offset (normalised units), not in SUGAR:
     with a few demos the head can otherwise fit every target through the offset with the heatmap elsewhere.
@@ -225,7 +241,10 @@ def policy_loss(output: PolicyOutput, target: torch.Tensor, offset_penalty: floa
     rotation = rotation.mean()
     openness = F.binary_cross_entropy_with_logits(output.open_logit, (target[:, 7] >= 0.5).float())
     offset = (output.offset ** 2).sum(1).mean() if output.offset is not None else position.new_zeros(())
-    return PolicyLoss(position + rotation + openness + offset_penalty * offset, position, rotation, openness, offset)
+    heatmap = (heatmap_loss(output, target[:, :3], heatmap_sigma) if heatmap_weight > 0 and output.centres is not None
+               else position.new_zeros(()))
+    total = position_weight * position + rotation + openness + offset_penalty * offset + heatmap_weight * heatmap
+    return PolicyLoss(total, position, rotation, openness, offset, heatmap)
 
 
 def count_parameters(module: nn.Module) -> int:
