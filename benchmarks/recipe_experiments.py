@@ -2,8 +2,7 @@
 keystep errors (``sugar-bc heldout``'s measure) on the training demos and on held-out demos. Prints a table and
 writes JSON.
 
-    python benchmarks/recipe_experiments.py --name lr3e-4 --data demos --heldout heldout --steps 3000 \\
-        --set trainer.optim.lr=3e-4 balance_tasks=true
+    python benchmarks/recipe_experiments.py --name lr --data demos --heldout heldout --set trainer.optim.lr=3e-4
 
 ``--set`` takes dotted ``TrainConfig`` fields (``trainer.optim.lr``, ``drop_path``, ...) with JSON values (a bare
 word is a string). Summary columns: the mean over tasks of the median position error, the share of (task,

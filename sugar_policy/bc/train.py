@@ -114,8 +114,8 @@ class TrainConfig:
 
 RECIPES: dict[str, dict] = {
     # measured on 10 demos per task of the ten tasks, 2 cores (README, "The ten-task recipe")
-    "multitask-cpu": {"preset": "cpu", "balance_tasks": True,
-                      "trainer": {"steps": 20000, "minutes": 60.0, "optim": {"lr": 3e-4}}},
+    "multitask-cpu": {"preset": "cpu", "balance_tasks": True, "position_weight": 100.0, "drop_path": 0.0,
+                      "trainer": {"steps": 15000, "minutes": 60.0, "optim": {"lr": 3e-4}}},
 }
 """Named training recipes: ``TrainConfig`` fields (nested as in ``to_dict``) that ``--recipe`` sets as defaults."""
 

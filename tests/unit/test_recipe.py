@@ -128,3 +128,41 @@ def test_heatmap_loss_is_lowest_when_the_heatmap_sits_at_the_target():
     assert policy_loss(off, target).heatmap == 0  # off by default: SUGAR's loss
     weighted = policy_loss(off, target, heatmap_weight=0.5)
     assert torch.isclose(weighted.total - policy_loss(off, target).total, 0.5 * weighted.heatmap)
+
+
+def test_bf16_precision_trains_and_other_precisions_are_refused(two_tasks, tmp_path):
+    with pytest.raises(ValueError, match="precision"):
+        TrainerConfig(precision="fp16")
+    from dataclasses import replace
+
+    config = recipe_config("multitask-cpu", tasks=(LONG, SHORT), out=str(tmp_path / "run"), data=str(two_tasks),
+                           demos=3)
+    small = TrainerConfig(steps=2, batch_size=4, log_every=1, save_every=2, device="cpu", precision="bf16",
+                          optim=OptimConfig(warmup_steps=1))
+    train(replace(config, trainer=small))
+    import csv
+
+    with open(RunLayout(tmp_path / "run").metrics, newline="") as handle:
+        losses = [float(row["total"]) for row in csv.DictReader(handle)]
+    assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
+
+
+def test_the_recipe_experiments_benchmark_trains_and_measures_both_splits(two_tasks, tmp_path, monkeypatch):
+    import sys
+
+    sys.path.insert(0, "benchmarks")
+    import recipe_experiments
+
+    assert recipe_experiments.parse_overrides(["trainer.optim.lr=3e-4", "balance_tasks=true", "preset=cpu"]) == {
+        "trainer": {"optim": {"lr": 3e-4}}, "balance_tasks": True, "preset": "cpu"}
+    with pytest.raises(ValueError, match="unknown config field"):
+        recipe_experiments.merge({"a": 1}, {"b": 2})
+    monkeypatch.setattr(sys, "argv", [
+        "recipe_experiments.py", "--name", "tiny", "--data", str(two_tasks), "--heldout", str(two_tasks),
+        "--tasks", LONG, SHORT, "--steps", "2", "--out", str(tmp_path), "--set", "demos=3", "trainer.batch_size=4",
+        "trainer.device=cpu", "position_weight=100"])
+    recipe_experiments.main()
+    result = json.loads((tmp_path / "tiny" / "experiment.json").read_text())
+    assert result["step"] == 2 and result["config"]["position_weight"] == 100
+    assert set(result["heldout"]["per_task_position_cm"]) == {LONG, SHORT}
+    assert len(result["train"]["per_task_position_cm"][LONG]) == 5
