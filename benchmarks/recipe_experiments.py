@@ -23,8 +23,9 @@ import torch
 
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.heldout import keystep_errors
-from sugar_policy.bc.train import TrainConfig, train
+from sugar_policy.bc.train import TrainConfig, replace_nested, train
 from sugar_policy.model.policy import SugarPolicy
+from sugar_policy.trainer import TrainerConfig
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -44,15 +45,6 @@ def parse_overrides(pairs: list[str]) -> dict:
             node = node.setdefault(parent, {})
         node[leaf] = value
     return nested
-
-
-def merge(base: dict, overrides: dict) -> dict:
-    out = dict(base)
-    for key, value in overrides.items():
-        if key not in base:
-            raise ValueError(f"unknown config field {key!r}; known: {sorted(base)}")
-        out[key] = merge(base[key], value) if isinstance(value, dict) else value
-    return out
 
 
 def summarise(reports: list[dict]) -> dict:
@@ -89,9 +81,9 @@ def main() -> None:
 
     tasks = tuple(sugar_envs.task_ids()) if args.tasks == ["all"] else tuple(args.tasks)
     run = Path(args.out) / args.name
-    base = TrainConfig(tasks=tasks, out=str(run), data=args.data).to_dict()
-    base["trainer"]["steps"], base["trainer"]["minutes"] = args.steps, args.minutes
-    config = TrainConfig.from_dict(merge(base, parse_overrides(args.set)))
+    base = TrainConfig(tasks=tasks, out=str(run), data=args.data,
+                       trainer=TrainerConfig(steps=args.steps, minutes=args.minutes))
+    config = replace_nested(base, parse_overrides(args.set))
     start = time.perf_counter()
     last = train(config, resume=(run / "checkpoints").exists())
     train_s = time.perf_counter() - start

@@ -222,11 +222,11 @@ def parse_command(name: str, args: list[str]):
     takes recipe R's settings as the defaults of every other option (``--help`` then shows them)."""
     config_type = COMMANDS[name][0]
     args = [LEGACY_FLAGS.get(name, {}).get(arg, arg) for arg in args]
-    default = None
-    if name == "train" and recipe_in(args) not in (None, "None"):
+    default, recipe = None, recipe_in(args) if name == "train" else None
+    if recipe not in (None, "None"):  # "None" is how tyro spells no recipe
         from sugar_policy.bc.train import recipe_config
 
-        default = TrainCommand(config=recipe_config(recipe_in(args)))
+        default = TrainCommand(config=recipe_config(recipe))
     return tyro.cli(config_type, args=args, prog=f"sugar-bc {name}", description=config_type.__doc__,
                     default=default)
 

@@ -8,7 +8,7 @@ metrics and TensorBoard events. ``resume=True`` continues a run from its latest 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -122,10 +122,11 @@ RECIPES: dict[str, dict] = {
 
 def replace_nested(config, changes: dict):
     """``config`` (a dataclass) with ``changes`` applied; a dict value changes the nested dataclass field-wise."""
+    names = {f.name for f in fields(config)}
     values = {}
     for key, value in changes.items():
-        if not hasattr(config, key):
-            raise ValueError(f"{type(config).__name__} has no field {key!r}")
+        if key not in names:
+            raise ValueError(f"{type(config).__name__} has no field {key!r}; fields: {sorted(names)}")
         values[key] = replace_nested(getattr(config, key), value) if isinstance(value, dict) else value
     return replace(config, **values)
 

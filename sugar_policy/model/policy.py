@@ -241,8 +241,9 @@ def policy_loss(output: PolicyOutput, target: torch.Tensor, offset_penalty: floa
     rotation = rotation.mean()
     openness = F.binary_cross_entropy_with_logits(output.open_logit, (target[:, 7] >= 0.5).float())
     offset = (output.offset ** 2).sum(1).mean() if output.offset is not None else position.new_zeros(())
-    heatmap = (heatmap_loss(output, target[:, :3], heatmap_sigma) if heatmap_weight > 0 and output.centres is not None
-               else position.new_zeros(()))
+    if heatmap_weight > 0 and output.centres is None:
+        raise ValueError("heatmap_weight > 0 needs the output's group centres (PolicyOutput.centres)")
+    heatmap = heatmap_loss(output, target[:, :3], heatmap_sigma) if heatmap_weight > 0 else position.new_zeros(())
     total = position_weight * position + rotation + openness + offset_penalty * offset + heatmap_weight * heatmap
     return PolicyLoss(total, position, rotation, openness, offset, heatmap)
 

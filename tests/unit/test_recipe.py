@@ -9,7 +9,7 @@ import torch
 
 from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.bc.demo_format import consolidate, file_metadata, write_part
-from sugar_policy.bc.train import RECIPES, TrainConfig, model_config_of, recipe_config, train
+from sugar_policy.bc.train import RECIPES, TrainConfig, model_config_of, recipe_config, replace_nested, train
 from sugar_policy.cli import parse_command
 from sugar_policy.model.policy import PolicyOutput, policy_loss
 from sugar_policy.model.pretrained import RunLayout
@@ -126,6 +126,9 @@ def test_heatmap_loss_is_lowest_when_the_heatmap_sits_at_the_target():
     assert policy_loss(on, target, heatmap_weight=1.0).heatmap < 0.05
     assert policy_loss(off, target, heatmap_weight=1.0).heatmap > 4.0
     assert policy_loss(off, target).heatmap == 0  # off by default: SUGAR's loss
+    with pytest.raises(ValueError, match="centres"):
+        policy_loss(PolicyOutput(position=target[:, :3], quaternion=target[:, 3:7], open_logit=torch.zeros(1),
+                                 heatmap=torch.ones(1, 3) / 3), target, heatmap_weight=1.0)
     weighted = policy_loss(off, target, heatmap_weight=0.5)
     assert torch.isclose(weighted.total - policy_loss(off, target).total, 0.5 * weighted.heatmap)
 
@@ -155,8 +158,10 @@ def test_the_recipe_experiments_benchmark_trains_and_measures_both_splits(two_ta
 
     assert recipe_experiments.parse_overrides(["trainer.optim.lr=3e-4", "balance_tasks=true", "preset=cpu"]) == {
         "trainer": {"optim": {"lr": 3e-4}}, "balance_tasks": True, "preset": "cpu"}
-    with pytest.raises(ValueError, match="unknown config field"):
-        recipe_experiments.merge({"a": 1}, {"b": 2})
+    with pytest.raises(ValueError, match="has no field 'to_dict'"):  # a method is not a field
+        replace_nested(TrainConfig(tasks=(LONG,), out="x"), {"to_dict": 1})
+    with pytest.raises(ValueError, match="TrainerConfig has no field 'lr'"):
+        replace_nested(TrainConfig(tasks=(LONG,), out="x"), {"trainer": {"lr": 1e-3}})
     monkeypatch.setattr(sys, "argv", [
         "recipe_experiments.py", "--name", "tiny", "--data", str(two_tasks), "--heldout", str(two_tasks),
         "--tasks", LONG, SHORT, "--steps", "2", "--out", str(tmp_path), "--set", "demos=3", "trainer.batch_size=4",
