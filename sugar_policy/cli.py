@@ -6,6 +6,9 @@ train     behaviour-clone the SUGAR policy on the demos of one or more tasks (to
 eval      run a trained policy on new scenes of each task and report success with 95% intervals
 heldout   teacher-forced keystep errors of a trained policy on held-out demos (no simulator)
 convert   turn a checkpoint of the earlier layout (checkpoints/last.pt) into a saved policy
+scenes    generate a pre-training corpus: objects dropped on the table, rendered, with instances, grasps and
+          referring expressions (resumable, any number of workers)
+scenes-inspect  summarise a corpus; --render draws samples (cloud, instances, grasps, expressions)
 
 Every option comes from a config dataclass (tyro builds the parser from the types, defaults and field
 docstrings, so each default is written once, in the config).
@@ -21,6 +24,7 @@ from typing import Annotated
 
 import tyro
 
+from sugar_envs.scenes.corpus import ScenesConfig
 from sugar_policy.bc.collect import CollectConfig
 from sugar_policy.bc.evaluate import EvalConfig
 from sugar_policy.bc.heldout import HeldoutConfig
@@ -59,6 +63,26 @@ class InspectCommand:
     """Task of the drawn episode (default: the first file)."""
     seed: int | None = None
     """Seed of the drawn episode (default: the first)."""
+
+
+@dataclass(frozen=True)
+class ScenesInspectCommand:
+    """Summarise a scene corpus; --render draws some of its samples."""
+
+    dir: tyro.conf.Positional[str]
+    """Corpus folder."""
+    render: bool = False
+    """Draw the first --samples samples: the cloud by colour and by instance, grasps, expressions."""
+    samples: int = 4
+    """How many samples to draw."""
+    out: str | None = None
+    """Folder of the pictures (default DIR/inspect)."""
+    ply: bool = False
+    """Also export each drawn sample as a .ply point cloud."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 1:
+            raise ValueError(f"samples must be an int >= 1, got {self.samples!r}")
 
 
 @dataclass(frozen=True)
@@ -196,6 +220,33 @@ def run_convert(command: ConvertCommand) -> int:
     return 0
 
 
+def run_scenes(config: ScenesConfig) -> int:
+    from sugar_envs.scenes.corpus import generate_corpus, summary_rows
+
+    start = time.perf_counter()
+    try:
+        stats = generate_corpus(config.out, config.scene, seed=config.seed, count=config.count,
+                                workers=config.workers, shard_size=config.shard_size,
+                                grasp_cache=Path(config.grasp_cache) if config.grasp_cache else None)
+    except KeyboardInterrupt:
+        print("\ninterrupted: every finished shard is kept; run the same command again to resume", file=sys.stderr)
+        return 130
+    for name, value in summary_rows(stats):
+        print(f"{name:<28} {value}")
+    print(f"{time.perf_counter() - start:.1f} s with {config.workers} worker(s); corpus in {config.out}")
+    return 0
+
+
+def run_scenes_inspect(command: ScenesInspectCommand) -> int:
+    from sugar_envs.scenes.inspect_corpus import render_samples, summarise_corpus
+
+    print(summarise_corpus(command.dir))
+    if command.render or command.ply:
+        for path in render_samples(command.dir, command.samples, command.out, ply=command.ply):
+            print(f"wrote {path}")
+    return 0
+
+
 COMMANDS = {
     "collect": (CollectConfig, run_collect),
     "inspect": (InspectCommand, run_inspect),
@@ -203,6 +254,8 @@ COMMANDS = {
     "eval": (EvalConfig, run_eval),
     "heldout": (HeldoutConfig, run_heldout),
     "convert": (ConvertCommand, run_convert),
+    "scenes": (ScenesConfig, run_scenes),
+    "scenes-inspect": (ScenesInspectCommand, run_scenes_inspect),
 }
 
 
@@ -244,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(exit_.code or 0)
     try:
         return COMMANDS[name][1](parsed)
-    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as error:
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as error:  # CorpusError is a ValueError
         print(f"sugar-bc {name}: error: {error}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,1 @@
+"""Generated pre-training scenes: object catalogue, scene generator, grasps, referring expressions, shards."""

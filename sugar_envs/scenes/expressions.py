@@ -1,0 +1,170 @@
+"""Referring expressions generated from scene state, each kept only where exactly one object satisfies it.
+
+The grammar (every expression is one of these; ``NOUN`` is a category name or ``object``):
+
+- attributes: ``the CATEGORY``, ``the COLOUR CATEGORY``, ``the COLOUR object``;
+- size extremes: ``the largest|smallest|tallest NOUN`` (by bounding-box volume, or height);
+- position relative to the robot: ``the leftmost|rightmost NOUN``, ``the NOUN closest to|farthest from the robot``;
+- relations to a landmark that an attribute expression names uniquely:
+  ``the NOUN left of|right of|in front of|behind LANDMARK``.
+
+The robot stands behind the table at ``ROBOT_BASE_POSITION`` and faces +x, so its left is +y and "in front of" a
+landmark means nearer the robot (smaller x). Extremes and relations need a clear margin, so that a person looking
+at the scene would agree: an extreme must beat the runner-up by ``SIZE_RATIO`` or ``POSITION_MARGIN``, and a
+relation must hold by ``POSITION_MARGIN``. Targets and landmarks must be visible in the cloud; uniqueness is
+checked against every object of the scene, visible or not. Pure python: no simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sugar_envs.geometry import ROBOT_BASE_POSITION
+
+SIZE_RATIO = 1.25
+"""An extreme size must exceed the runner-up's by this factor (volume, or height for ``tallest``)."""
+POSITION_MARGIN = 0.03
+"""Metres by which a position extreme or a relation must hold."""
+MIN_VISIBLE_POINTS = 32
+"""Targets and landmarks need at least this many points in the cloud."""
+SIZE_WORDS = ("largest", "smallest", "tallest")
+SIDE_WORDS = ("leftmost", "rightmost")
+DISTANCE_WORDS = ("closest to", "farthest from")
+RELATIONS = ("left of", "right of", "in front of", "behind")
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """What the expressions know of one object."""
+
+    instance_id: int
+    category: str
+    colour: str
+    extents: tuple[float, float, float]
+    """World-axis bounding-box size (m)."""
+    position: tuple[float, float, float]
+    """World bounding-box centre (m)."""
+    num_points: int
+    """Points of this object in the cloud."""
+
+    @property
+    def visible(self) -> bool:
+        return self.num_points >= MIN_VISIBLE_POINTS
+
+    @property
+    def volume(self) -> float:
+        return float(np.prod(self.extents))
+
+    @property
+    def height(self) -> float:
+        return float(self.extents[2])
+
+    @property
+    def distance_to_robot(self) -> float:
+        return float(np.hypot(self.position[0] - ROBOT_BASE_POSITION[0], self.position[1] - ROBOT_BASE_POSITION[1]))
+
+
+def of_noun(objects: list[SceneObject], noun: str) -> list[SceneObject]:
+    return [o for o in objects if noun == "object" or o.category == noun]
+
+
+def extreme(objects: list[SceneObject], value, largest: bool, *, ratio: float | None = None,
+            margin: float | None = None) -> SceneObject | None:
+    """The object with the largest (or smallest) ``value`` if it beats the runner-up clearly, else None."""
+    if not objects:
+        return None
+    ranked = sorted(objects, key=value, reverse=largest)
+    if len(ranked) == 1:
+        return ranked[0]
+    best, second = value(ranked[0]), value(ranked[1])
+    if ratio is not None:
+        clear = best >= ratio * second if largest else best * ratio <= second
+    else:
+        clear = best - second >= margin if largest else second - best >= margin
+    return ranked[0] if clear else None
+
+
+def size_extreme(objects: list[SceneObject], word: str) -> SceneObject | None:
+    if word == "tallest":
+        return extreme(objects, lambda o: o.height, True, ratio=SIZE_RATIO)
+    return extreme(objects, lambda o: o.volume, word == "largest", ratio=SIZE_RATIO)
+
+
+def side_extreme(objects: list[SceneObject], word: str) -> SceneObject | None:
+    return extreme(objects, lambda o: o.position[1], word == "leftmost", margin=POSITION_MARGIN)
+
+
+def distance_extreme(objects: list[SceneObject], word: str) -> SceneObject | None:
+    return extreme(objects, lambda o: o.distance_to_robot, word == "farthest from", margin=POSITION_MARGIN)
+
+
+def holds(relation: str, target: SceneObject, landmark: SceneObject) -> bool:
+    dx = target.position[0] - landmark.position[0]
+    dy = target.position[1] - landmark.position[1]
+    return {"left of": dy >= POSITION_MARGIN, "right of": dy <= -POSITION_MARGIN,
+            "in front of": dx <= -POSITION_MARGIN, "behind": dx >= POSITION_MARGIN}[relation]
+
+
+def attribute_names(objects: list[SceneObject]) -> dict[int, list[str]]:
+    """Instance id -> the attribute expressions naming it uniquely."""
+    names: dict[int, list[str]] = {o.instance_id: [] for o in objects}
+    for o in objects:
+        if sum(p.category == o.category for p in objects) == 1:
+            names[o.instance_id].append(f"the {o.category}")
+        if sum(p.category == o.category and p.colour == o.colour for p in objects) == 1:
+            names[o.instance_id].append(f"the {o.colour} {o.category}")
+        if sum(p.colour == o.colour for p in objects) == 1:
+            names[o.instance_id].append(f"the {o.colour} object")
+    return names
+
+
+def referring_expressions(objects: list[SceneObject]) -> list[tuple[str, int]]:
+    """Every unique expression of the grammar for every visible object, as (text, instance id), in a fixed order."""
+    found: list[tuple[str, int]] = []
+    visible = {o.instance_id for o in objects if o.visible}
+    names = attribute_names(objects)
+    for instance_id, texts in names.items():
+        found += [(text, instance_id) for text in texts if instance_id in visible]
+    nouns = ["object", *sorted({o.category for o in objects})]
+    for noun in nouns:
+        group = of_noun(objects, noun)
+        for words, pick in ((SIZE_WORDS, size_extreme), (SIDE_WORDS, side_extreme)):
+            for word in words:
+                chosen = pick(group, word)
+                if chosen is not None and chosen.instance_id in visible and len(group) > 1:
+                    found.append((f"the {word} {noun}", chosen.instance_id))
+        for word in DISTANCE_WORDS:
+            chosen = distance_extreme(group, word)
+            if chosen is not None and chosen.instance_id in visible and len(group) > 1:
+                found.append((f"the {noun} {word} the robot", chosen.instance_id))
+    landmarks = [(o, texts[0]) for o in objects if o.visible for texts in [names[o.instance_id]] if texts]
+    for landmark, landmark_name in landmarks:
+        others = [o for o in objects if o.instance_id != landmark.instance_id]
+        for noun in nouns:
+            group = of_noun(others, noun)
+            for relation in RELATIONS:
+                matching = [o for o in group if holds(relation, o, landmark)]
+                if len(matching) == 1 and matching[0].instance_id in visible:
+                    found.append((f"the {noun} {relation} {landmark_name}", matching[0].instance_id))
+    return found
+
+
+def with_article(words: str) -> str:
+    return f"{'an' if words[0] in 'aeiou' else 'a'} {words}"
+
+
+def descriptions(category: str, colour: str, size: str) -> list[str]:
+    """Text descriptions of one object (its CML text targets and single-object captions)."""
+    texts = [with_article(f"{colour} {category}"), f"the {category} is {colour}"]
+    if size:
+        texts.insert(1, with_article(f"{size} {colour} {category}"))
+    return texts
+
+
+def caption(objects: list[SceneObject]) -> str:
+    """One sentence naming every object of a scene, e.g. ``a red cup, a blue cube and a duck on a table``."""
+    named = [with_article(f"{o.colour} {o.category}") for o in sorted(objects, key=lambda o: o.instance_id)]
+    listed = named[0] if len(named) == 1 else ", ".join(named[:-1]) + f" and {named[-1]}"
+    return f"{listed} on a table"
