@@ -1,0 +1,123 @@
+"""Referring expressions: every kept one names exactly one object, checked by an evaluator written from the grammar."""
+
+import re
+
+import numpy as np
+import pytest
+
+from sugar_envs.geometry import ROBOT_BASE_POSITION
+from sugar_envs.scenes.expressions import (
+    MIN_VISIBLE_POINTS,
+    POSITION_MARGIN,
+    SIZE_RATIO,
+    SceneObject,
+    caption,
+    descriptions,
+    referring_expressions,
+)
+
+CATEGORIES = ["cube", "cup", "teddy bear", "blob", "jenga block"]
+COLOURS = ["red", "blue", "azure", "gray"]
+
+
+def random_scene(rng, count):
+    objects = []
+    for instance in range(1, count + 1):
+        extents = tuple(rng.uniform(0.02, 0.12, size=3))
+        position = (rng.uniform(-0.2, 0.3), rng.uniform(-0.3, 0.3), extents[2] / 2)
+        objects.append(SceneObject(instance, str(rng.choice(CATEGORIES)), str(rng.choice(COLOURS)), extents,
+                                   position, int(rng.choice([0, 10, 200, 500]))))
+    return objects
+
+
+def distance(o):
+    return np.hypot(o.position[0] - ROBOT_BASE_POSITION[0], o.position[1] - ROBOT_BASE_POSITION[1])
+
+
+def satisfying(text, objects):
+    """Brute force: the objects the expression ``text`` is true of, read from the text alone."""
+    nouns = "|".join(["object", *map(re.escape, CATEGORIES)])
+    colours = "|".join(COLOURS)
+
+    def of(noun, pool):
+        return [o for o in pool if noun == "object" or o.category == noun]
+
+    def clear_extreme(pool, key, largest, ratio=None, margin=None):
+        ranked = sorted(pool, key=key, reverse=largest)
+        if len(ranked) < 2:
+            return []
+        a, b = key(ranked[0]), key(ranked[1])
+        if ratio:
+            ok = a >= ratio * b if largest else a * ratio <= b
+        else:
+            ok = a - b >= margin if largest else b - a >= margin
+        return [ranked[0]] if ok else []
+
+    if m := re.fullmatch(rf"the ({colours}) ({nouns})", text):
+        return [o for o in objects if o.colour == m[1] and (m[2] == "object" or o.category == m[2])]
+    if m := re.fullmatch(rf"the ({nouns})", text):
+        return of(m[1], objects)
+    if m := re.fullmatch(rf"the (largest|smallest|tallest) ({nouns})", text):
+        key = (lambda o: o.extents[2]) if m[1] == "tallest" else (lambda o: np.prod(o.extents))
+        return clear_extreme(of(m[2], objects), key, m[1] != "smallest", ratio=SIZE_RATIO)
+    if m := re.fullmatch(rf"the (leftmost|rightmost) ({nouns})", text):
+        return clear_extreme(of(m[2], objects), lambda o: o.position[1], m[1] == "leftmost", margin=POSITION_MARGIN)
+    if m := re.fullmatch(rf"the ({nouns}) (closest to|farthest from) the robot", text):
+        return clear_extreme(of(m[1], objects), distance, m[2] == "farthest from", margin=POSITION_MARGIN)
+    if m := re.fullmatch(rf"the ({nouns}) (left of|right of|in front of|behind) (the .+)", text):
+        landmarks = satisfying(m[3], objects)
+        assert len(landmarks) == 1, f"landmark {m[3]!r} of {text!r} is not unique"
+        landmark = landmarks[0]
+        dx = np.array([o.position[0] - landmark.position[0] for o in objects])
+        dy = np.array([o.position[1] - landmark.position[1] for o in objects])
+        test = {"left of": dy >= POSITION_MARGIN, "right of": dy <= -POSITION_MARGIN,
+                "in front of": dx <= -POSITION_MARGIN, "behind": dx >= POSITION_MARGIN}[m[2]]
+        return [o for o, t in zip(objects, test, strict=True) if t and o is not landmark and o in of(m[1], objects)]
+    raise AssertionError(f"{text!r} is outside the grammar")
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_every_expression_names_exactly_its_target(seed):
+    rng = np.random.default_rng(seed)
+    objects = random_scene(rng, int(rng.integers(2, 11)))
+    found = referring_expressions(objects)
+    by_id = {o.instance_id: o for o in objects}
+    for text, target in found:
+        matches = satisfying(text, objects)
+        assert [o.instance_id for o in matches] == [target], (text, target, [o.instance_id for o in matches])
+        assert by_id[target].num_points >= MIN_VISIBLE_POINTS
+    assert len(set(found)) == len(found)
+
+
+def test_scenes_produce_every_kind_of_expression():
+    texts = []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        texts += [t for t, _ in referring_expressions(random_scene(rng, int(rng.integers(2, 11))))]
+    for word in ("largest", "smallest", "tallest", "leftmost", "rightmost", "closest to", "farthest from",
+                 "left of", "right of", "in front of", "behind"):
+        assert any(word in t for t in texts), word
+
+
+def test_ambiguous_colour_and_category_are_not_expressions():
+    a = SceneObject(1, "cup", "red", (0.05, 0.05, 0.08), (0.0, 0.0, 0.04), 100)
+    b = SceneObject(2, "cup", "red", (0.05, 0.05, 0.08), (0.0, 0.2, 0.04), 100)
+    texts = [t for t, _ in referring_expressions([a, b])]
+    assert "the red cup" not in texts and "the cup" not in texts
+    assert ("the leftmost cup", 2) in referring_expressions([a, b])
+
+
+def test_hidden_objects_are_never_targets_but_count_for_uniqueness():
+    seen = SceneObject(1, "cup", "red", (0.05, 0.05, 0.08), (0.0, 0.0, 0.04), 100)
+    hidden = SceneObject(2, "cup", "blue", (0.05, 0.05, 0.08), (0.0, 0.2, 0.04), 3)
+    found = referring_expressions([seen, hidden])
+    assert all(target == 1 for _, target in found)
+    assert ("the cup", 1) not in found and ("the red cup", 1) in found
+
+
+def test_descriptions_and_caption_use_the_right_article():
+    assert descriptions("cube", "azure", "") == ["an azure cube", "the cube is azure"]
+    assert descriptions("cup", "red", "small")[1] == "a small red cup"
+    objects = [SceneObject(2, "duck", "yellow", (0.1,) * 3, (0, 0, 0), 50),
+               SceneObject(1, "cup", "orange", (0.1,) * 3, (0, 0, 0), 50)]
+    assert caption(objects) == "an orange cup and a yellow duck on a table"
