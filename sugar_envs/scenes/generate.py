@@ -12,8 +12,8 @@ A sample (the dict ``make_sample`` returns and ``read_samples`` yields):
 - ``objects``: per object ``instance_id``, ``key`` (catalogue), ``category``, ``colour``, ``size``, ``extents``
   and ``position`` (world bounding box), ``pose`` (x y z qw qx qy qz), ``num_points``, ``descriptions``;
 - ``expressions``: (text, instance id) pairs, each naming exactly one object (``sugar_envs.scenes.expressions``);
-- ``grasps``: ``valid`` (N,) bool and ``pose`` (N, 4, 4) float32 world-frame TCP pose of the nearest
-  collision-free grasp of the point's own object (identity where not valid);
+- ``grasps``: ``valid`` (N,) bool, ``pose`` (N, 4, 4) float32 world-frame TCP pose of the nearest
+  collision-free grasp of the point's own object (identity where not valid) and its ``width`` (N,) (m);
 - ``caption``, ``camera_poses`` (C, 4, 4) camera-to-world (OpenGL axes), ``kind``, ``split``, ``index``, ``seed``.
 """
 
@@ -248,13 +248,12 @@ def make_sample(options: SceneOptions, seed: int, index: int, *, grasp_cache=Non
                         "size": obj.size, "extents": [float(v) for v in size],
                         "position": [float(v) for v in centre], "pose": pose_vector(poses[instance - 1]),
                         "num_points": num_points, "description": texts[0], "descriptions": texts})
-    grasp_valid, grasp_pose = scene_grasps(chosen, poses, world_meshes, xyz, instance_id, options, grasp_cache)
     return {
         "points": np.concatenate([xyz, rgb], axis=1).astype(np.float32),
         "instance_id": instance_id.astype(np.int32),
         "objects": records,
         "expressions": referring_expressions(scene_objects) if options.kind == "multi" else [],
-        "grasps": {"valid": grasp_valid, "pose": grasp_pose},
+        "grasps": scene_grasps(chosen, poses, world_meshes, xyz, instance_id, options, grasp_cache),
         "caption": caption(scene_objects),
         "camera_poses": np.asarray(rendered.camera_poses, np.float32),
         "kind": options.kind, "split": options.split, "index": int(index), "seed": int(seed),
@@ -288,19 +287,21 @@ def crop_box(meshes, margin: float) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def scene_grasps(chosen, poses, world_meshes, xyz, instance_id, options: SceneOptions,
-                 cache) -> tuple[np.ndarray, np.ndarray]:
-    """Per point the nearest collision-free grasp of its own object: (N,) valid, (N, 4, 4) world TCP pose."""
-    from sugar_envs.scenes.grasps import collision_free_in_scene, grasp_library, label_points
+def scene_grasps(chosen, poses, world_meshes, xyz, instance_id, options: SceneOptions, cache) -> dict:
+    """Per point the nearest collision-free grasp of its own object: ``valid`` (N,), ``pose`` (N, 4, 4) world
+    TCP pose (identity where not valid) and ``width`` (N,) the opening at the contacts (m, 0 where not valid)."""
+    from sugar_envs.scenes.grasps import GraspSet, collision_free_in_scene, grasp_library, label_points
 
     by_instance = {}
     for instance, (obj, matrix) in enumerate(zip(chosen, poses, strict=True), start=1):
         library = grasp_library(obj.key, object_mesh(obj), options.grasp_library_size, library_seed(obj.key),
                                 cache=cache)
         world = library.transformed(matrix)
-        keep = collision_free_in_scene(world, world_meshes)
-        by_instance[instance] = world.subset(keep)
+        by_instance[instance] = world.subset(collision_free_in_scene(world, world_meshes))
     valid, index, table = label_points(xyz, instance_id, by_instance, max_distance=options.grasp_distance)
+    widths = GraspSet.concatenate([by_instance[i] for i in sorted(by_instance)]).widths
     pose = np.tile(np.eye(4, dtype=np.float32), (len(xyz), 1, 1))
     pose[valid] = table[index[valid]]
-    return valid, pose
+    width = np.zeros(len(xyz), np.float32)
+    width[valid] = widths[index[valid]]
+    return {"valid": valid, "pose": pose, "width": width}

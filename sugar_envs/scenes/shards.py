@@ -9,7 +9,7 @@ Layout of a corpus folder::
 
 A shard holds, for its S samples of N points: ``points`` (S, N, 6) float16 (xyz in metres: 0.5 mm steps below
 1 m; rgb in [0, 1]), ``instance_id`` (S, N) uint8, ``grasp_index`` (S, N) int32 into ``grasp_poses`` (G, 4, 4)
-float32 (-1: no grasp), ``grasp_offsets`` (S + 1,) where sample s's grasps start, and ``metadata`` (S,) JSON:
+float32 and ``grasp_widths`` (G,) (-1: no grasp), ``grasp_offsets`` (S + 1,) where sample s's grasps start, and ``metadata`` (S,) JSON:
 objects, expressions, caption, camera poses, kind, split, index, seed. Shards are written to a temporary file and
 renamed, so a shard on disk is complete or absent.
 """
@@ -42,22 +42,22 @@ def shard_path(root: Path, shard: int) -> Path:
     return Path(root) / SHARD_DIR / shard_name(shard)
 
 
-def pack_grasps(samples: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-point grasp poses as an index into one table of distinct poses per sample."""
+def pack_grasps(samples: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-point grasps as an index into one table of distinct (pose, width) rows per sample: index (S, N),
+    poses (G, 4, 4), widths (G,), offsets (S + 1,)."""
     indices, tables, offsets = [], [], [0]
     for sample in samples:
-        valid, pose = sample["grasps"]["valid"], sample["grasps"]["pose"]
+        grasps = sample["grasps"]
+        valid = grasps["valid"]
         index = np.full(len(valid), -1, np.int32)
-        if valid.any():
-            table, inverse = np.unique(pose[valid].reshape(-1, 16), axis=0, return_inverse=True)
-            index[valid] = offsets[-1] + inverse.reshape(-1)
-            tables.append(table.reshape(-1, 4, 4).astype(np.float32))
-            offsets.append(offsets[-1] + len(table))
-        else:
-            offsets.append(offsets[-1])
+        rows = np.concatenate([grasps["pose"][valid].reshape(-1, 16), grasps["width"][valid, None]], axis=1)
+        table, inverse = np.unique(rows, axis=0, return_inverse=True)
+        index[valid] = offsets[-1] + inverse.reshape(-1)
+        tables.append(table.astype(np.float32))
+        offsets.append(offsets[-1] + len(table))
         indices.append(index)
-    table = np.concatenate(tables) if tables else np.zeros((0, 4, 4), np.float32)
-    return np.stack(indices), table, np.asarray(offsets, np.int64)
+    table = np.concatenate(tables)
+    return np.stack(indices), table[:, :16].reshape(-1, 4, 4), table[:, 16], np.asarray(offsets, np.int64)
 
 
 def metadata_of(sample: dict) -> str:
@@ -75,7 +75,7 @@ def write_shard(path: Path, shard: int, first_index: int, samples: list[dict]) -
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    grasp_index, grasp_poses, grasp_offsets = pack_grasps(samples)
+    grasp_index, grasp_poses, grasp_widths, grasp_offsets = pack_grasps(samples)
     try:
         with h5py.File(temporary, "w") as file:
             file.attrs.update(format=FORMAT, format_version=FORMAT_VERSION, shard=shard, first_index=first_index,
@@ -86,6 +86,7 @@ def write_shard(path: Path, shard: int, first_index: int, samples: list[dict]) -
                                 compression="lzf")
             file.create_dataset("grasp_index", data=grasp_index, compression="lzf")
             file.create_dataset("grasp_poses", data=grasp_poses)
+            file.create_dataset("grasp_widths", data=grasp_widths)
             file.create_dataset("grasp_offsets", data=grasp_offsets)
             file.create_dataset("metadata", data=[metadata_of(s) for s in samples], dtype=h5py.string_dtype())
         os.replace(temporary, path)
@@ -115,8 +116,8 @@ def _open_shard(path: Path):
         if int(file.attrs.get("format_version", -1)) != FORMAT_VERSION:
             raise CorpusError(f"{path}: shard format version {file.attrs.get('format_version')} is not the "
                               f"version {FORMAT_VERSION} this package reads")
-        missing = [k for k in ("points", "instance_id", "grasp_index", "grasp_poses", "grasp_offsets", "metadata")
-                   if k not in file]
+        missing = [k for k in ("points", "instance_id", "grasp_index", "grasp_poses", "grasp_widths",
+                               "grasp_offsets", "metadata") if k not in file]
         if missing:
             raise CorpusError(f"{path}: shard lacks {missing}")
     except CorpusError:
@@ -151,6 +152,7 @@ def read_shard(path: Path) -> Iterator[dict]:
             instance_id = file["instance_id"][()].astype(np.int32)
             grasp_index = file["grasp_index"][()]
             grasp_poses = file["grasp_poses"][()]
+            grasp_widths = file["grasp_widths"][()]
             metadata = [m.decode() if isinstance(m, bytes) else m for m in file["metadata"][()]]
         except (OSError, KeyError) as error:
             raise CorpusError(f"{path}: damaged shard ({error})") from None
@@ -162,10 +164,12 @@ def read_shard(path: Path) -> Iterator[dict]:
         valid = grasp_index[s] >= 0
         pose = np.tile(identity, (len(valid), 1, 1))
         pose[valid] = grasp_poses[grasp_index[s][valid]]
+        width = np.zeros(len(valid), np.float32)
+        width[valid] = grasp_widths[grasp_index[s][valid]]
         yield {
             "points": points[s], "instance_id": instance_id[s], "objects": meta["objects"],
             "expressions": [(text, int(instance)) for text, instance in meta["expressions"]],
-            "grasps": {"valid": valid, "pose": pose}, "caption": meta["caption"],
+            "grasps": {"valid": valid, "pose": pose, "width": width}, "caption": meta["caption"],
             "camera_poses": np.asarray(meta["camera_poses"], np.float32), "kind": meta["kind"],
             "split": meta["split"], "index": meta["index"], "seed": meta["seed"],
         }
@@ -176,7 +180,7 @@ def read_samples(root: Path | str) -> Iterator[dict]:
 
     Each is a dict: ``points`` (N, 6) float32, ``instance_id`` (N,) int32 (0 = table), ``objects`` (dicts with
     ``instance_id``, ``category``, ``colour``, ``description``s, ...), ``expressions`` [(text, instance_id)],
-    ``grasps`` {``valid`` (N,) bool, ``pose`` (N, 4, 4) float32}, ``split``, ``kind`` and more
+    ``grasps`` {``valid`` (N,) bool, ``pose`` (N, 4, 4) float32, ``width`` (N,) m}, ``split``, ``kind`` and more
     (``sugar_envs.scenes.generate``). Raises ``CorpusError`` naming the file for a missing, truncated or foreign
     shard."""
     root = Path(root)

@@ -34,10 +34,10 @@ def distance(o):
     return np.hypot(o.position[0] - ROBOT_BASE_POSITION[0], o.position[1] - ROBOT_BASE_POSITION[1])
 
 
-def satisfying(text, objects):
+def satisfying(text, objects, categories=tuple(CATEGORIES), colour_names=tuple(COLOURS)):
     """Brute force: the objects the expression ``text`` is true of, read from the text alone."""
-    nouns = "|".join(["object", *map(re.escape, CATEGORIES)])
-    colours = "|".join(COLOURS)
+    nouns = "|".join(["object", *map(re.escape, categories)])
+    colours = "|".join(colour_names)
 
     def of(noun, pool):
         return [o for o in pool if noun == "object" or o.category == noun]
@@ -65,7 +65,7 @@ def satisfying(text, objects):
     if m := re.fullmatch(rf"the ({nouns}) (closest to|farthest from) the robot", text):
         return clear_extreme(of(m[1], objects), distance, m[2] == "farthest from", margin=POSITION_MARGIN)
     if m := re.fullmatch(rf"the ({nouns}) (left of|right of|in front of|behind) (the .+)", text):
-        landmarks = satisfying(m[3], objects)
+        landmarks = satisfying(m[3], objects, categories, colour_names)
         assert len(landmarks) == 1, f"landmark {m[3]!r} of {text!r} is not unique"
         landmark = landmarks[0]
         dx = np.array([o.position[0] - landmark.position[0] for o in objects])
