@@ -8,10 +8,10 @@ Layout of a corpus folder::
     shards/shard-00000.h5 ...   samples [k * shard_size, (k + 1) * shard_size)
 
 A shard holds, for its S samples of N points: ``points`` (S, N, 6) float16 (xyz in metres: 0.5 mm steps below
-1 m; rgb in [0, 1]), ``instance_id`` (S, N) uint8, ``grasp_index`` (S, N) int32 into ``grasp_poses`` (G, 4, 4)
-float32 and ``grasp_widths`` (G,) (-1: no grasp), ``grasp_offsets`` (S + 1,) where sample s's grasps start, and ``metadata`` (S,) JSON:
-objects, expressions, caption, camera poses, kind, split, index, seed. Shards are written to a temporary file and
-renamed, so a shard on disk is complete or absent.
+1 m; rgb in [0, 1]), ``instance_id`` (S, N) uint8, ``grasp_index`` (S, N) int32 (-1: no grasp) into
+``grasp_poses`` (G, 4, 4) float32 and ``grasp_widths`` (G,), ``grasp_offsets`` (S + 1,) where sample s's grasps
+start, and ``metadata`` (S,) JSON: objects, expressions, caption, camera poses, kind, split, index, seed.
+Shards are written to a temporary file and renamed, so a shard on disk is complete or absent.
 """
 
 from __future__ import annotations

@@ -153,5 +153,5 @@ def test_default_catalogue_reads_pybullet_objects():
     assert {"duck", "mug", "teddy bear"} <= named
     for obj in [*blobs[::250], *(o for o in catalogue.objects if o.category in named)]:
         size = extents(obj)
-        assert 0.004 < size.min() and size.max() < 0.13, (obj.key, size)
+        assert size.min() > 0.004 and size.max() < 0.13, (obj.key, size)
         np.testing.assert_allclose(collision_mesh(obj).bounds.mean(axis=0), 0, atol=1e-6, err_msg=obj.key)
