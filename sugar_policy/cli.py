@@ -9,6 +9,7 @@ convert   turn a checkpoint of the earlier layout (checkpoints/last.pt) into a s
 scenes    generate a pre-training corpus: objects dropped on the table, rendered, with instances, grasps and
           referring expressions (resumable, any number of workers)
 scenes-inspect  summarise a corpus; --render draws samples (cloud, instances, grasps, expressions)
+grasps    compute every catalogue object's grasp library once and verify a sample by a simulated close-and-lift
 
 Every option comes from a config dataclass (tyro builds the parser from the types, defaults and field
 docstrings, so each default is written once, in the config).
@@ -25,6 +26,7 @@ from typing import Annotated
 import tyro
 
 from sugar_envs.scenes.corpus import ScenesConfig
+from sugar_envs.scenes.grasp_report import GraspsConfig
 from sugar_policy.bc.collect import CollectConfig
 from sugar_policy.bc.evaluate import EvalConfig
 from sugar_policy.bc.heldout import HeldoutConfig
@@ -237,6 +239,21 @@ def run_scenes(config: ScenesConfig) -> int:
     return 0
 
 
+def run_grasps(config: GraspsConfig) -> int:
+    from sugar_envs.scenes.grasp_report import report_path, run_grasps, summary_by_source
+
+    start = time.perf_counter()
+    try:
+        report = run_grasps(config)
+    except KeyboardInterrupt:
+        print("\ninterrupted: every finished object is kept; run the same command again to resume", file=sys.stderr)
+        return 130
+    print(summary_by_source(report))
+    path = report_path(config.grasp_cache, config.catalogue, config.library_size)
+    print(f"{time.perf_counter() - start:.1f} s; report {path}")
+    return 0
+
+
 def run_scenes_inspect(command: ScenesInspectCommand) -> int:
     from sugar_envs.scenes.inspect_corpus import render_samples, summarise_corpus
 
@@ -256,6 +273,7 @@ COMMANDS = {
     "convert": (ConvertCommand, run_convert),
     "scenes": (ScenesConfig, run_scenes),
     "scenes-inspect": (ScenesInspectCommand, run_scenes_inspect),
+    "grasps": (GraspsConfig, run_grasps),
 }
 
 

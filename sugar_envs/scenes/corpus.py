@@ -25,6 +25,7 @@ import tyro
 from sugar_envs.observation import is_int
 from sugar_envs.scenes.catalogue import load_catalogue
 from sugar_envs.scenes.generate import SceneOptions, make_sample
+from sugar_envs.scenes.grasp_report import manifest_with_report
 from sugar_envs.scenes.shards import (
     CATALOGUE_FILE,
     CORPUS_FILE,
@@ -132,7 +133,7 @@ def writer_lock(root: Path):
         handle.close()
 
 
-def prepare_folder(root: Path, info: dict) -> None:
+def prepare_folder(root: Path, info: dict, grasp_cache: Path | None = None) -> None:
     """Write the corpus metadata, or check that the corpus already there was made with the same options."""
     path = root / CORPUS_FILE
     if path.exists():
@@ -144,8 +145,10 @@ def prepare_folder(root: Path, info: dict) -> None:
         return
     if any(root.iterdir()) and {p.name for p in root.iterdir()} - {LOCK_FILE}:
         raise CorpusError(f"{root} is not empty and holds no corpus; use an empty or new folder")
-    (root / CATALOGUE_FILE).write_text(json.dumps(load_catalogue(info["options"]["catalogue"]).manifest(),
-                                                  indent=1))
+    options = info["options"]
+    manifest = manifest_with_report(load_catalogue(options["catalogue"]).manifest(), grasp_cache,
+                                    options["catalogue"], options["grasp_library_size"])
+    (root / CATALOGUE_FILE).write_text(json.dumps(manifest, indent=1))
     temporary = path.with_name(f".{path.name}.tmp")
     temporary.write_text(json.dumps(info, indent=2))
     os.replace(temporary, path)
@@ -189,7 +192,7 @@ def generate_corpus(root: Path | str, options: SceneOptions, *, seed: int, count
     root = Path(root)
     info = corpus_info(options, seed, count, shard_size)
     with writer_lock(root):
-        prepare_folder(root, info)
+        prepare_folder(root, info, grasp_cache)
         remove_stale_temporaries(root)
         shards = range(-(-count // shard_size))
         todo = [k for k in shards

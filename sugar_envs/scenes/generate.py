@@ -65,7 +65,7 @@ class SceneOptions:
     """Voxel edge (m) of the fusion's down-sampling, as the benchmark's."""
     crop_margin: float = 0.05
     """Metres around the objects' bounding box kept in the cloud (a kept table would otherwise dominate it)."""
-    grasp_library_size: int = 300
+    grasp_library_size: int = 500
     """Grasps sampled once per object and cached; in piles only a few per cent survive the scene filter."""
     grasp_distance: float = 0.03
     """A point gets a grasp only if the grasp's nearest contact lies within this distance (m)."""
