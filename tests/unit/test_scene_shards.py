@@ -9,7 +9,8 @@ import pytest
 from sugar_envs.scenes.catalogue import HELDOUT_CATEGORIES, collision_mesh, extents, is_heldout, load_catalogue
 from sugar_envs.scenes.corpus import ScenesConfig, corpus_info, prepare_folder, writer_lock
 from sugar_envs.scenes.generate import SceneOptions
-from sugar_envs.scenes.shards import CORPUS_FILE, CorpusError, read_samples, read_shard, shard_path, write_shard
+from sugar_envs.scenes.shards import CORPUS_FILE, CorpusError, read_shard, shard_path, write_shard
+from sugar_policy.pretrain import read_samples
 
 
 def synthetic_sample(rng, index, points=64):
