@@ -321,9 +321,9 @@ class _Obstacles:
         """(C,) True where a vertex of a mesh is inside a hand box, or a corner, face centre or centre of a hand
         box inside a closed part (sure collisions: it may miss some, never invents one)."""
         result = _points_in_hand(self.vertices, poses, widths, clearance)
-        if self.solids.empty:
-            return result
         rest = np.flatnonzero(~result)
+        if self.solids.empty or not len(rest):
+            return result
         probes = _box_probe_points(poses[rest], widths[rest], clearance)
         result[rest] = self.solids.inside(probes.reshape(-1, 3)).reshape(probes.shape[:2]).any(axis=1)
         return result

@@ -387,3 +387,13 @@ def test_module_loads_no_simulator():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_pretest_handles_candidates_that_all_surely_collide():
+    from sugar_envs.scenes.grasps import _Obstacles
+
+    cube = trimesh.creation.box(extents=[0.01] * 3)
+    cube.apply_translation([0, 0, -0.08])  # inside the palm of a hand at the identity pose
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    collide = _Obstacles([cube]).surely_collide(poses, np.full(3, 0.04), 0.002)
+    assert collide.tolist() == [True, True, True]
