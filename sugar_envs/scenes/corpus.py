@@ -22,6 +22,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from sugar_envs.files import write_json_atomic
 from sugar_envs.observation import is_int
 from sugar_envs.scenes.catalogue import load_catalogue
 from sugar_envs.scenes.generate import SceneOptions, make_sample
@@ -134,7 +135,8 @@ def writer_lock(root: Path):
 
 
 def prepare_folder(root: Path, info: dict, grasp_cache: Path | None = None) -> None:
-    """Write the corpus metadata, or check that the corpus already there was made with the same options."""
+    """Write the corpus metadata, or check that the corpus already there was made with the same options; then
+    (re)write the catalogue manifest with the latest grasp report (``sugar-bc grasps`` may have run since)."""
     path = root / CORPUS_FILE
     if path.exists():
         existing = json.loads(path.read_text())
@@ -142,16 +144,14 @@ def prepare_folder(root: Path, info: dict, grasp_cache: Path | None = None) -> N
         if differing:
             details = "; ".join(f"{k}: on disk {existing.get(k)!r}, now {info.get(k)!r}" for k in differing)
             raise CorpusError(f"{root} holds a corpus made with other settings ({details}); use another --out")
-        return
-    if any(root.iterdir()) and {p.name for p in root.iterdir()} - {LOCK_FILE}:
+    elif {p.name for p in root.iterdir()} - {LOCK_FILE}:
         raise CorpusError(f"{root} is not empty and holds no corpus; use an empty or new folder")
+    else:
+        write_json_atomic(path, info)
     options = info["options"]
     manifest = manifest_with_report(load_catalogue(options["catalogue"]).manifest(), grasp_cache,
                                     options["catalogue"], options["grasp_library_size"])
-    (root / CATALOGUE_FILE).write_text(json.dumps(manifest, indent=1))
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(info, indent=2))
-    os.replace(temporary, path)
+    write_json_atomic(root / CATALOGUE_FILE, manifest)
 
 
 def remove_stale_temporaries(root: Path) -> None:
