@@ -14,7 +14,8 @@ A sample (the dict ``make_sample`` returns and ``read_samples`` yields):
 - ``expressions``: (text, instance id) pairs, each naming exactly one object (``sugar_envs.scenes.expressions``);
 - ``grasps``: ``valid`` (N,) bool, ``pose`` (N, 4, 4) float32 world-frame TCP pose of the nearest
   collision-free grasp of the point's own object (identity where not valid) and its ``width`` (N,) (m);
-- ``caption``, ``camera_poses`` (C, 4, 4) camera-to-world (OpenGL axes), ``kind``, ``split``, ``index``, ``seed``.
+- ``caption``, ``camera_poses`` (C, 4, 4) camera-to-world (OpenGL axes), ``kind``, ``split``, ``index``, ``seed``,
+  ``attempt`` (0 unless the first draws failed).
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ from sugar_envs.scenes.expressions import SceneObject, caption, descriptions, re
 
 KINDS = ("single", "multi")
 CAMERA_CHOICES = ("1", "3", "mixed")
+SCENE_VOXEL_SIZE, SINGLE_VOXEL_SIZE = 0.005, 0.002
+SCENE_CAMERA_DISTANCES, SINGLE_CAMERA_DISTANCES = (0.55, 0.95), (0.3, 0.45)
+MAX_ATTEMPTS = 5
 TABLE_MARGIN = 0.005
 """Points at or below the table top + margin (m) are the table (the benchmark's default)."""
 SHOULDER_FOV = np.deg2rad(50.0)
@@ -61,8 +65,9 @@ class SceneOptions:
     """Width and height of each camera (pixels); 128 is the benchmark's."""
     num_points: int = 4096
     """Points per sample (the paper's 4096)."""
-    voxel_size: float = 0.005
-    """Voxel edge (m) of the fusion's down-sampling, as the benchmark's."""
+    voxel_size: float | None = None
+    """Voxel edge (m) of the fusion's down-sampling; None: 5 mm for scenes (the benchmark's), 2 mm for single
+    objects, whose cameras stand closer so that a 5 cm object gets more than a few hundred distinct points."""
     crop_margin: float = 0.05
     """Metres around the objects' bounding box kept in the cloud (a kept table would otherwise dominate it)."""
     grasp_library_size: int = 500
@@ -92,11 +97,25 @@ class SceneOptions:
             raise ValueError(f"table_share must be a number in [0, 1], got {self.table_share!r}")
         for name in ("voxel_size", "crop_margin", "grasp_distance"):
             value = getattr(self, name)
+            if value is None and name == "voxel_size":
+                continue
             if not (is_number(value) and value >= 0 and np.isfinite(value)):
                 raise ValueError(f"{name} must be a number >= 0 (m), got {value!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def voxel(self) -> float:
+        """The voxel edge in use (m)."""
+        if self.voxel_size is not None:
+            return self.voxel_size
+        return SINGLE_VOXEL_SIZE if self.kind == "single" else SCENE_VOXEL_SIZE
+
+    @property
+    def camera_distances(self) -> tuple[float, float]:
+        """Range of a camera's distance to the scene centre (m)."""
+        return SINGLE_CAMERA_DISTANCES if self.kind == "single" else SCENE_CAMERA_DISTANCES
 
     @classmethod
     def from_dict(cls, values: dict) -> SceneOptions:
@@ -153,15 +172,16 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return pose
 
 
-def camera_eyes(count: int, target: np.ndarray, rng: np.random.Generator, ring: bool) -> list[np.ndarray]:
-    """Camera positions around ``target``: elevation 35-70 degrees, 0.55-0.95 m away; evenly spread azimuths
-    with jitter when ``ring`` (or several cameras), else one uniform azimuth."""
+def camera_eyes(count: int, target: np.ndarray, rng: np.random.Generator,
+                distances: tuple[float, float]) -> list[np.ndarray]:
+    """Camera positions around ``target``: elevation 35-70 degrees, ``distances`` away, azimuths spread evenly
+    with up to 17 degrees of jitter (one camera: a uniform azimuth)."""
     start = rng.uniform(0, 2 * np.pi)
     eyes = []
     for k in range(count):
-        azimuth = start + 2 * np.pi * k / count + (rng.uniform(-0.3, 0.3) if count > 1 or ring else 0.0)
+        azimuth = start + 2 * np.pi * k / count + (rng.uniform(-0.3, 0.3) if count > 1 else 0.0)
         elevation = np.deg2rad(rng.uniform(35, 70))
-        distance = rng.uniform(0.55, 0.95)
+        distance = rng.uniform(*distances)
         offset = distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
                                       np.sin(elevation)])
         eyes.append(target + offset)
@@ -197,12 +217,12 @@ def sample_cloud(rendered, low, high, options: SceneOptions, keep_table: bool, r
     if not keep_table:
         keep &= rendered.xyz[:, 2] > TABLE_TOP_Z + TABLE_MARGIN
     xyz, rgb, entity = rendered.xyz[keep], rendered.rgb[keep], rendered.segmentation[keep]
-    voxels = voxel_first_indices(xyz, options.voxel_size)
+    voxels = voxel_first_indices(xyz, options.voxel)
     xyz, rgb, instance = xyz[voxels], rgb[voxels], rendered.instance_of(entity[voxels])
     on_object = np.flatnonzero(instance > 0)
     on_table = np.flatnonzero(instance == 0)
     if len(on_object) == 0:
-        raise RuntimeError("no object is visible in this sample (every camera missed them)")
+        raise SampleDrawError("no object is visible in this sample (every camera missed them)")
     table_count = min(len(on_table), int(round(options.table_share * options.num_points)) if keep_table else 0)
     table_count = max(table_count, min(len(on_table), options.num_points - len(on_object)) if keep_table else 0)
     picked_table = on_table[rng.choice(len(on_table), size=table_count, replace=False)] if table_count else []
@@ -211,11 +231,27 @@ def sample_cloud(rendered, low, high, options: SceneOptions, keep_table: bool, r
     return xyz[pick].astype(np.float32), rgb[pick].astype(np.float32) / 255.0, instance[pick].astype(np.int32)
 
 
+class SampleDrawError(RuntimeError):
+    """A draw that gives no usable sample (every object left the table, or no camera saw one)."""
+
+
 def make_sample(options: SceneOptions, seed: int, index: int, *, grasp_cache=None) -> dict:
-    """Sample ``index`` of the corpus ``(options, seed)``: the same dict for the same arguments in any process."""
+    """Sample ``index`` of the corpus ``(options, seed)``: the same dict for the same arguments in any process.
+
+    A draw that fails is drawn again from ``(seed, index, attempt)``, so even a retried sample depends only on its
+    index; the sample records its ``attempt``."""
+    for attempt in range(MAX_ATTEMPTS):
+        try:
+            return draw_sample(options, seed, index, attempt, grasp_cache)
+        except SampleDrawError as failure:
+            reason = failure
+    raise RuntimeError(f"sample {index} of seed {seed} failed {MAX_ATTEMPTS} draws; the last: {reason}")
+
+
+def draw_sample(options: SceneOptions, seed: int, index: int, attempt: int, grasp_cache) -> dict:
     from sugar_envs.scenes.simulate import DROP_CENTRE_HIGH, DROP_CENTRE_LOW, settled_poses, spread_radius
 
-    rng = sample_rng(seed, index)
+    rng = sample_rng(seed, index) if attempt == 0 else np.random.default_rng([seed, index, attempt])
     pool = load_catalogue(options.catalogue).split(options.split)
     if options.kind == "single":
         count, camera_count = 1, 3
@@ -225,15 +261,16 @@ def make_sample(options: SceneOptions, seed: int, index: int, *, grasp_cache=Non
     chosen = draw_objects(pool, count, rng)
     centre = rng.uniform(DROP_CENTRE_LOW, DROP_CENTRE_HIGH)
     poses = settled_poses(chosen, rng, options.settle_steps, centre)
-    inside = [on_table(pose, centre, spread_radius(len(chosen))) for pose in poses]
+    half_width = spread_radius(chosen)
+    inside = [on_table(pose, centre, half_width) for pose in poses]
     chosen = [obj for obj, keep in zip(chosen, inside, strict=True) if keep]
     poses = [pose for pose, keep in zip(poses, inside, strict=True) if keep]
     if not chosen:
-        raise RuntimeError(f"sample {index}: every dropped object left the table")
+        raise SampleDrawError(f"sample {index}: every dropped object left the table")
     world_meshes = [transformed_mesh(obj, matrix) for obj, matrix in zip(chosen, poses, strict=True)]
     low, high = crop_box(world_meshes, options.crop_margin)
     target = np.array([*(low[:2] + high[:2]) / 2, 0.03])
-    eyes = camera_eyes(camera_count, target, rng, ring=options.kind == "single")
+    eyes = camera_eyes(camera_count, target, rng, options.camera_distances)
     rendered = render_stage(options.image_size).render(chosen, poses, [look_at(eye, target) for eye in eyes])
     xyz, rgb, instance_id = sample_cloud(rendered, low, high, options, options.kind == "multi", rng)
     scene_objects, records = [], []
@@ -256,7 +293,7 @@ def make_sample(options: SceneOptions, seed: int, index: int, *, grasp_cache=Non
         "grasps": scene_grasps(chosen, poses, world_meshes, xyz, instance_id, options, grasp_cache),
         "caption": caption(scene_objects),
         "camera_poses": np.asarray(rendered.camera_poses, np.float32),
-        "kind": options.kind, "split": options.split, "index": int(index), "seed": int(seed),
+        "kind": options.kind, "split": options.split, "index": int(index), "seed": int(seed), "attempt": attempt,
     }
 
 

@@ -77,9 +77,11 @@ class GraspSamplerConfig:
     """Widest grasp (m): contact distance below this; plus twice ``clearance`` at most the hand's 0.08 opening."""
     rolls: int = 6
     """Approach directions tried per contact pair, evenly spaced about the closing axis (random phase per pair)."""
-    depths: tuple[float, ...] = (0.0, 0.01, 0.02)
+    depths: tuple[float, ...] = (0.0, 0.005, 0.01)
     """TCP offsets (m) along the approach beyond the contacts' midpoint tried per approach: positive = the object
-    deeper between the fingers (contacts at TCP z = -depth); each within the fingers' z range (-0.0095..0.0374)."""
+    deeper between the fingers (contacts at TCP z = -depth); each within the fingers' z range (-0.0095..0.0374).
+    Not deeper than 1 cm: below the pads the real fingers recede, and 2 cm deep grasps lifted 33 of 42 in the
+    simulated check against 217 of 218 at 0-1 cm (``grasp_check``)."""
     surface_samples: int = 256
     """Surface points drawn per round (each tries one ray to the opposite side)."""
     max_rounds: int = 10

@@ -113,11 +113,12 @@ def draw_grasps(ax, sample: dict, gripper_outline) -> None:
     valid = np.flatnonzero(sample["grasps"]["valid"])
     if not len(valid):
         return
-    poses = sample["grasps"]["pose"][valid]
-    distinct = np.unique(poses.reshape(len(poses), -1), axis=0).reshape(-1, 4, 4)
+    rows = np.concatenate([sample["grasps"]["pose"][valid].reshape(-1, 16), sample["grasps"]["width"][valid, None]],
+                          axis=1)
+    distinct = np.unique(rows, axis=0)
     rng = np.random.default_rng(0)
-    for pose in distinct[rng.permutation(len(distinct))[:GRASPS_DRAWN]]:
-        line = gripper_outline(pose, 0.06)
+    for row in distinct[rng.permutation(len(distinct))[:GRASPS_DRAWN]]:
+        line = gripper_outline(row[:16].reshape(4, 4), float(row[16]))
         ax.plot(line[:, 0], line[:, 1], line[:, 2], color="black", linewidth=1.2)
 
 

@@ -65,6 +65,7 @@ def metadata_of(sample: dict) -> str:
         "objects": sample["objects"], "expressions": [list(e) for e in sample["expressions"]],
         "caption": sample["caption"], "camera_poses": np.asarray(sample["camera_poses"]).tolist(),
         "kind": sample["kind"], "split": sample["split"], "index": sample["index"], "seed": sample["seed"],
+        "attempt": sample.get("attempt", 0),
     })
 
 
@@ -171,7 +172,7 @@ def read_shard(path: Path) -> Iterator[dict]:
             "expressions": [(text, int(instance)) for text, instance in meta["expressions"]],
             "grasps": {"valid": valid, "pose": pose, "width": width}, "caption": meta["caption"],
             "camera_poses": np.asarray(meta["camera_poses"], np.float32), "kind": meta["kind"],
-            "split": meta["split"], "index": meta["index"], "seed": meta["seed"],
+            "split": meta["split"], "index": meta["index"], "seed": meta["seed"], "attempt": meta["attempt"],
         }
 
 

@@ -46,6 +46,8 @@ DROP_CENTRE_LOW, DROP_CENTRE_HIGH = np.array([-0.15, -0.2]), np.array([0.2, 0.2]
 WALL_HEIGHT = 0.5
 WALL_THICKNESS = 0.05
 DROP_GAP = 0.01
+WALL_CLEARANCE = 0.005
+"""Metres between a dropped object's bounding sphere and the walls at the start."""
 """Metres between the bounding spheres of objects stacked for the drop."""
 TIMESTEP = 1 / 100
 SETTLED_SPEED, SETTLED_SPIN = 0.005, 0.05
@@ -169,9 +171,15 @@ def add_object_visual(builder: sapien.ActorBuilder, obj: CatalogueObject) -> Non
         raise ValueError(f"{obj.key}: unknown shape kind {kind!r}")
 
 
-def spread_radius(count: int) -> float:
-    """Half width (m) of the square the objects are dropped into: wider for more objects."""
-    return 0.07 + 0.02 * count
+def reach(obj: CatalogueObject) -> float:
+    """Radius (m) of the object's bounding sphere: how far it can reach from its centre in any rotation."""
+    return float(np.linalg.norm(extents(obj))) / 2
+
+
+def spread_radius(objects: list[CatalogueObject]) -> float:
+    """Half width (m) of the walled square the objects are dropped into: wider for more objects, and wide enough
+    that the largest one starts clear of the walls."""
+    return max(0.07 + 0.02 * len(objects), max(reach(o) for o in objects) + WALL_CLEARANCE)
 
 
 def settle(scene: sapien.Scene, bodies: list, max_steps: int) -> None:
@@ -210,18 +218,18 @@ def settled_poses(objects: list[CatalogueObject], rng: np.random.Generator, sett
     scene = sapien.Scene([sapien.physx.PhysxCpuSystem()])
     scene.set_timestep(TIMESTEP)
     table_builder(scene, visual=False).build_kinematic(name="table")
-    half_width = spread_radius(len(objects))
+    half_width = spread_radius(objects)
     build_walls(scene, centre, half_width)
     entities, bodies = [], []
     height = DROP_GAP
     for index, obj in enumerate(objects):
         builder = scene.create_actor_builder()
         add_object_collision(builder, obj)
-        xy = centre + rng.uniform(-half_width * 0.8, half_width * 0.8, size=2)
-        reach = float(np.linalg.norm(extents(obj))) / 2  # no rotation makes it reach further from its centre
-        height += reach
+        room = half_width - reach(obj) - WALL_CLEARANCE  # objects that start inside a wall get flung away
+        xy = centre + rng.uniform(-room, room, size=2)
+        height += reach(obj)
         builder.initial_pose = sapien.Pose(p=[*xy, height], q=list(random_quaternion(rng)))
-        height += reach + DROP_GAP
+        height += reach(obj) + DROP_GAP
         entity = builder.build(name=f"object_{index + 1}")
         entities.append(entity)
         bodies.append(entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent))

@@ -156,3 +156,21 @@ def test_default_catalogue_reads_pybullet_objects():
         size = extents(obj)
         assert size.min() > 0.004 and size.max() < 0.13, (obj.key, size)
         np.testing.assert_allclose(collision_mesh(obj).bounds.mean(axis=0), 0, atol=1e-6, err_msg=obj.key)
+
+
+def test_a_failed_draw_is_drawn_again_from_its_attempt_number(monkeypatch):
+    from sugar_envs.scenes import generate
+
+    calls = []
+
+    def draw(options, seed, index, attempt, grasp_cache):
+        calls.append(attempt)
+        if attempt < 2:
+            raise generate.SampleDrawError("every dropped object left the table")
+        return {"index": index, "attempt": attempt}
+
+    monkeypatch.setattr(generate, "draw_sample", draw)
+    assert generate.make_sample(SceneOptions(), 0, 5) == {"index": 5, "attempt": 2} and calls == [0, 1, 2]
+    monkeypatch.setattr(generate, "draw_sample", lambda *a: (_ for _ in ()).throw(generate.SampleDrawError("no")))
+    with pytest.raises(RuntimeError, match="failed 5 draws"):
+        generate.make_sample(SceneOptions(), 0, 5)
