@@ -1,6 +1,7 @@
 """Scene corpus throughput: seconds per sample in one warm process for primitives and the default mix, with one
 and three cameras, and single-object samples; then a real two-worker corpus run (start-up included); then grasp
-library seconds per object by source from the ``sugar-bc grasps`` report. Prints tables and writes JSON.
+library seconds per object by source from the ``sugar-bc grasps`` report; and the fusion's voxel selection with
+packed numpy keys against open3d's on one scene's camera points. Prints tables and writes JSON.
 
     sugar-bc grasps --catalogue default --workers 2          # libraries first, as the corpus recipe does
     python benchmarks/scene_throughput.py --samples 30 --out outputs/bench/scene_throughput.json
@@ -17,6 +18,8 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from sugar_envs.files import write_json_atomic
 from sugar_envs.scenes.corpus import generate_corpus
@@ -66,6 +69,50 @@ def measure_corpus(count: int, workers: int, cache: Path) -> dict:
             "samples_per_hour_warm": 3600 * workers * 16 / statistics.median(s.seconds for s in stats)}
 
 
+def rendered_points() -> np.ndarray:
+    """World xyz of every camera pixel of one three-camera scene of six objects, cropped as the generator does."""
+    from sugar_envs.fusion import crop_mask
+    from sugar_envs.scenes.catalogue import load_catalogue
+    from sugar_envs.scenes.generate import camera_eyes, crop_box, draw_objects, look_at, render_stage, transformed_mesh
+    from sugar_envs.scenes.simulate import settled_poses
+
+    rng = np.random.default_rng(0)
+    objects = draw_objects(load_catalogue("default").split("train"), 6, rng)
+    poses = settled_poses(objects, rng, 300, np.zeros(2))
+    low, high = crop_box([transformed_mesh(o, p) for o, p in zip(objects, poses, strict=True)], 0.05)
+    target = np.array([*(low[:2] + high[:2]) / 2, 0.03])
+    cameras = [look_at(eye, target) for eye in camera_eyes(3, target, rng, (0.55, 0.95))]
+    rendered = render_stage(128).render(objects, poses, cameras)
+    return rendered.xyz[crop_mask(rendered.xyz, low, high)]
+
+
+def open3d_first_indices(xyz: np.ndarray, voxel: float) -> np.ndarray:
+    """The first point of each voxel through open3d's ``voxel_down_sample_and_trace`` (same voxel grid)."""
+    import open3d
+
+    cloud = open3d.geometry.PointCloud(open3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    low = np.floor(xyz.min(axis=0) / voxel) * voxel
+    _, _, members = cloud.voxel_down_sample_and_trace(voxel, low, xyz.max(axis=0) + voxel)
+    return np.sort([min(m) for m in members])
+
+
+def measure_voxels(repeats: int) -> dict:
+    """Seconds per voxel selection of one scene's camera points: packed numpy keys (what the fusion uses) against
+    open3d, alternated; and whether they keep the same points."""
+    from sugar_envs.fusion import voxel_first_indices
+
+    xyz = rendered_points()
+    seconds = {"numpy": [], "open3d": []}
+    for _ in range(repeats):
+        for name, pick in (("numpy", voxel_first_indices), ("open3d", open3d_first_indices)):
+            start = time.perf_counter()
+            pick(xyz, 0.005)
+            seconds[name].append(time.perf_counter() - start)
+    same = bool(np.array_equal(voxel_first_indices(xyz, 0.005), open3d_first_indices(xyz, 0.005)))
+    return {"points": len(xyz), "numpy_s": statistics.median(seconds["numpy"]),
+            "open3d_s": statistics.median(seconds["open3d"]), "same_points": same}
+
+
 def library_costs(cache_arg: str | None, catalogue: str, library_size: int) -> list[dict]:
     report = read_report(report_path(cache_arg, catalogue, library_size))
     groups: dict[str, list[dict]] = {}
@@ -94,6 +141,9 @@ def main() -> None:
     for row in rows:
         print(f"{row['variant']:<30} {row['median_s']:>9.3f} {row['mean_s']:>8.3f} "
               f"{row['samples_per_hour_one_core']:>15.0f} {row['libraries_made']:>15}")
+    voxels = measure_voxels(20)
+    print(f"\nvoxel selection of {voxels['points']} camera points: numpy {1000 * voxels['numpy_s']:.1f} ms, "
+          f"open3d {1000 * voxels['open3d_s']:.1f} ms, same points: {voxels['same_points']}")
     corpus = measure_corpus(args.corpus_samples, args.workers, cache)
     print(f"\ncorpus run (default mix, mixed cameras): {corpus['samples']} samples with {corpus['workers']} workers "
           f"in {corpus['wall_s']:.1f} s = {corpus['samples_per_hour']:.0f} samples/h (start-up included), "
@@ -105,7 +155,8 @@ def main() -> None:
             print(f"{row['source']:<22} {row['objects']:>7} {row['median_library_s']:>16.2f} "
                   f"{row['mean_grasps']:>12.0f}")
     write_json_atomic(Path(args.out), {"machine": platform.processor() or platform.machine(), "variants": rows,
-                                       "corpus": corpus, "grasp_libraries": libraries})
+                                       "corpus": corpus, "voxels": voxels,
+                                       "grasp_libraries": libraries})
     print(f"\nwrote {args.out}")
 
 
