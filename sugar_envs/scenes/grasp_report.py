@@ -28,7 +28,7 @@ class GraspsConfig:
     """Compute and verify the grasp library of every object of a catalogue (``sugar-bc grasps``)."""
 
     catalogue: str = "default"
-    """``default`` (primitives + pybullet objects) or ``primitives``."""
+    """``default`` (primitives + pybullet objects), ``primitives`` or ``libero`` (default + LIBERO objects)."""
     library_size: int = 500
     """Grasps sampled per object (the scene generator's ``--grasp-library-size`` must match to reuse them)."""
     verify: int = 8
@@ -126,7 +126,7 @@ def summary_by_source(report: dict[str, dict]) -> str:
     groups: dict[str, list[dict]] = defaultdict(list)
     for record in report.values():
         group = record["source"] if record["category"] != "blob" else "pybullet blobs"
-        groups[group if group != "pybullet" else "pybullet named"].append(record)
+        groups[group if group != "pybullet" else "pybullet named"].append(record)  # libero stays its own
     lines = [f"{'source':<16} {'objects':>7} {'no grasp':>8} {'grasps/object':>13} {'lifted':>14} "
              f"{'s/object':>8}"]
     for name in sorted(groups):
