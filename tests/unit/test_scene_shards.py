@@ -174,3 +174,16 @@ def test_a_failed_draw_is_drawn_again_from_its_attempt_number(monkeypatch):
     monkeypatch.setattr(generate, "draw_sample", lambda *a: (_ for _ in ()).throw(generate.SampleDrawError("no")))
     with pytest.raises(RuntimeError, match="failed 5 draws"):
         generate.make_sample(SceneOptions(), 0, 5)
+
+
+def test_libero_catalogue_without_its_packages_says_how_to_install(monkeypatch):
+    from sugar_envs.scenes import catalogue, libero
+
+    pytest.importorskip("pybullet_data")
+    monkeypatch.setattr(libero, "libero_asset_dirs", lambda: [])
+    catalogue.load_catalogue.cache_clear()
+    try:
+        with pytest.raises(RuntimeError, match=r"sugar-bench\[libero\]"):
+            catalogue.load_catalogue("libero")
+    finally:
+        catalogue.load_catalogue.cache_clear()
