@@ -297,8 +297,11 @@ def collision_mesh(obj: CatalogueObject):
     raise ValueError(f"{obj.key}: unknown shape kind {kind!r}")
 
 
+_mesh_extents: dict[str, np.ndarray] = {}
+
+
 def extents(obj: CatalogueObject) -> np.ndarray:
-    """(3,) bounding-box size (m) of the object in its own frame."""
+    """(3,) bounding-box size (m) of the object in its own frame (a mesh is read once per process)."""
     shape = obj.shape
     kind = shape["kind"]
     if kind == "box":
@@ -313,5 +316,6 @@ def extents(obj: CatalogueObject) -> np.ndarray:
         return np.array([2 * shape["radius"]] * 2 + [shape["height"]])
     if kind == "tube":
         return np.array([2 * shape["outer_radius"]] * 2 + [shape["height"]])
-    mesh = collision_mesh(obj)
-    return mesh.extents
+    if obj.key not in _mesh_extents:
+        _mesh_extents[obj.key] = collision_mesh(obj).extents
+    return _mesh_extents[obj.key].copy()

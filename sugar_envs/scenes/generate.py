@@ -332,12 +332,14 @@ def scene_grasps(chosen, poses, world_meshes, xyz, instance_id, options: SceneOp
     TCP pose (identity where not valid) and ``width`` (N,) the opening at the contacts (m, 0 where not valid)."""
     from sugar_envs.scenes.grasps import GraspSet, collision_free_in_scene, grasp_library, label_points
 
-    by_instance = {}
-    for instance, (obj, matrix) in enumerate(zip(chosen, poses, strict=True), start=1):
-        library = grasp_library(obj.key, object_mesh(obj), options.grasp_library_size, library_seed(obj.key),
-                                cache=cache)
-        world = library.transformed(matrix)
-        by_instance[instance] = world.subset(collision_free_in_scene(world, world_meshes))
+    worlds = [grasp_library(obj.key, object_mesh(obj), options.grasp_library_size, library_seed(obj.key),
+                            cache=cache).transformed(matrix) for obj, matrix in zip(chosen, poses, strict=True)]
+    # one collision check of every object's grasps against the whole scene: the scene's BVHs are built once
+    everything = GraspSet.concatenate(worlds)
+    keep = collision_free_in_scene(everything, world_meshes)
+    starts = np.cumsum([0, *(len(w) for w in worlds)])
+    by_instance = {instance: world.subset(keep[starts[instance - 1]:starts[instance]])
+                   for instance, world in enumerate(worlds, start=1)}
     valid, index, table = label_points(xyz, instance_id, by_instance, max_distance=options.grasp_distance)
     widths = GraspSet.concatenate([by_instance[i] for i in sorted(by_instance)]).widths
     pose = np.tile(np.eye(4, dtype=np.float32), (len(xyz), 1, 1))
