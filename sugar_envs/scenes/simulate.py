@@ -225,7 +225,7 @@ def settled_poses(objects: list[CatalogueObject], rng: np.random.Generator, sett
     for index, obj in enumerate(objects):
         builder = scene.create_actor_builder()
         add_object_collision(builder, obj)
-        room = half_width - reach(obj) - WALL_CLEARANCE  # objects that start inside a wall get flung away
+        room = max(0.0, half_width - reach(obj) - WALL_CLEARANCE)  # objects starting inside a wall get flung away
         xy = centre + rng.uniform(-room, room, size=2)
         height += reach(obj)
         builder.initial_pose = sapien.Pose(p=[*xy, height], q=list(random_quaternion(rng)))

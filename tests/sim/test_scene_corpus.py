@@ -157,3 +157,12 @@ def test_inspect_writes_pictures_and_ply(reference, tmp_path):
 
     cloud = open3d.io.read_point_cloud(str(tmp_path / "multi_000000.ply"))
     assert len(cloud.points) == OPTIONS.num_points
+
+
+def test_the_largest_object_alone_starts_inside_its_walls():
+    from sugar_envs.scenes.simulate import settled_poses, spread_radius
+
+    bowl = load_catalogue("primitives").by_key()["primitive/bowl/red/large"]
+    for seed in range(5):  # its room to move is 0 up to rounding: never a negative range
+        poses = settled_poses([bowl], np.random.default_rng(seed), 50, np.zeros(2))
+        assert np.abs(poses[0][:2, 3]).max() <= spread_radius([bowl])
