@@ -114,7 +114,9 @@ def measure_voxels(repeats: int) -> dict:
 
 
 def library_costs(cache_arg: str | None, catalogue: str, library_size: int) -> list[dict]:
-    report = read_report(report_path(cache_arg, catalogue, library_size))
+    from sugar_envs.scenes.catalogue import load_catalogue
+
+    report = read_report(report_path(cache_arg, catalogue, library_size), load_catalogue(catalogue).objects)
     groups: dict[str, list[dict]] = {}
     for record in report.values():
         source = "pybullet blobs" if record["category"] == "blob" else (

@@ -215,9 +215,12 @@ def pybullet_objects(data_dir: Path) -> list[CatalogueObject]:
         mesh, urdf = folder / f"{folder.name}.obj", folder / f"{folder.name}.urdf"
         if not (mesh.exists() and urdf.exists()):
             continue
+        vertices = obj_vertices(mesh)
+        if not np.isfinite(vertices).all():  # random_urdfs/168 has NaN vertices
+            continue
         low, high = BLOB_EXTENT_RANGE
         longest = low + (high - low) * (zlib.crc32(folder.name.encode()) % 1000) / 999
-        scale, offset = mesh_fit(obj_vertices(mesh), longest)
+        scale, offset = mesh_fit(vertices, longest)
         rgb = urdf_rgba(urdf)
         colour = nearest_colour_name(rgb)
         relative = f"random_urdfs/{folder.name}/{folder.name}.obj"

@@ -8,6 +8,7 @@ where it stopped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing
 import os
@@ -52,13 +53,19 @@ def grasp_folder(grasp_cache: str | Path | None) -> Path:
 
 
 def report_path(grasp_cache: str | Path | None, catalogue: str, library_size: int) -> Path:
-    """Where the report of this catalogue (by content hash) and library size lives."""
-    digest = load_catalogue(catalogue).digest()[:12]
-    return grasp_folder(grasp_cache) / f"report-{catalogue}-{digest}-{library_size}.jsonl"
+    """Where the report of this catalogue name and library size lives."""
+    return grasp_folder(grasp_cache) / f"report-{catalogue}-{library_size}.jsonl"
 
 
-def read_report(path: Path) -> dict[str, dict]:
-    """Object key -> its report line (a half-written last line from a kill is ignored)."""
+def object_digest(obj: CatalogueObject) -> str:
+    """Hash of an object's manifest entry: a report line counts only for the object it was made for."""
+    return hashlib.sha256(json.dumps(obj.manifest(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def read_report(path: Path, objects=None) -> dict[str, dict]:
+    """Object key -> its report line (a half-written last line from a kill is ignored; with ``objects``, only lines
+    made for those objects as they are now)."""
+    current = {o.key: object_digest(o) for o in objects} if objects is not None else None
     records = {}
     if path.exists():
         for line in path.read_text().splitlines():
@@ -66,7 +73,8 @@ def read_report(path: Path) -> dict[str, dict]:
                 record = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            records[record["key"]] = record
+            if current is None or current.get(record["key"]) == record.get("object_digest"):
+                records[record["key"]] = record
     return records
 
 
@@ -79,8 +87,8 @@ def check_object(job) -> dict:
     start = time.perf_counter()
     library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key), cache=folder)
     library_seconds = time.perf_counter() - start
-    record = {"key": obj.key, "source": obj.source, "category": obj.category, "split": obj.split,
-              "grasps": len(library), "library_seconds": round(library_seconds, 3)}
+    record = {"key": obj.key, "object_digest": object_digest(obj), "source": obj.source, "category": obj.category,
+              "split": obj.split, "grasps": len(library), "library_seconds": round(library_seconds, 3)}
     if verify:
         from sugar_envs.scenes.grasp_check import verify_library
 
@@ -97,8 +105,8 @@ def run_grasps(config: GraspsConfig, progress: bool = True) -> dict[str, dict]:
     folder = grasp_folder(config.grasp_cache)
     folder.mkdir(parents=True, exist_ok=True)
     path = report_path(config.grasp_cache, config.catalogue, config.library_size)
-    done = read_report(path)
     objects = load_catalogue(config.catalogue).objects
+    done = read_report(path, objects)
     todo: list[CatalogueObject] = [o for o in objects
                                    if o.key not in done or ("verified" not in done[o.key] and config.verify)]
     jobs = [(obj, config.library_size, config.verify, folder) for obj in todo]
@@ -142,7 +150,7 @@ def summary_by_source(report: dict[str, dict]) -> str:
 
 def manifest_with_report(manifest: list[dict], grasp_cache, catalogue: str, library_size: int) -> list[dict]:
     """The catalogue manifest with each object's grasp count and verified lift rate, where a report exists."""
-    report = read_report(report_path(grasp_cache, catalogue, library_size))
+    report = read_report(report_path(grasp_cache, catalogue, library_size), load_catalogue(catalogue).objects)
     out = []
     for entry in manifest:
         record = report.get(entry["key"])

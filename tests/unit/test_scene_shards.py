@@ -149,7 +149,8 @@ def test_default_catalogue_reads_pybullet_objects():
     pytest.importorskip("pybullet_data")
     catalogue = load_catalogue("default")
     blobs = [o for o in catalogue.objects if o.category == "blob"]
-    assert len(blobs) == 1000
+    assert len(blobs) == 999  # random_urdfs/168 has NaN vertices and is left out
+    assert all(np.isfinite(extents(o)).all() for o in catalogue.objects if o.source == "pybullet")
     named = {o.category for o in catalogue.objects if o.source == "pybullet"} - {"blob"}
     assert {"duck", "mug", "teddy bear"} <= named
     for obj in [*blobs[::250], *(o for o in catalogue.objects if o.category in named)]:
