@@ -1,7 +1,8 @@
 """Scene corpus throughput: seconds per sample in one warm process for primitives and the default mix, with one
 and three cameras, and single-object samples; then a real two-worker corpus run (start-up included); then grasp
-library seconds per object by source from the ``sugar-bc grasps`` report; and the fusion's voxel selection with
-packed numpy keys against open3d's on one scene's camera points. Prints tables and writes JSON.
+library seconds per object by source from the ``sugar-bc grasps`` report (the objects whose library it computed);
+and the fusion's voxel selection with packed numpy keys against open3d's on one scene's camera points. Prints
+tables and writes JSON.
 
     sugar-bc grasps --catalogue default --workers 2          # libraries first, as the corpus recipe does
     python benchmarks/scene_throughput.py --samples 30 --out outputs/bench/scene_throughput.json
@@ -122,10 +123,11 @@ def library_costs(cache_arg: str | None, catalogue: str, library_size: int) -> l
         source = "pybullet blobs" if record["category"] == "blob" else (
             "pybullet named" if record["source"] == "pybullet" else record["source"])
         groups.setdefault(source, []).append(record)
+    groups = {source: [r for r in records if r.get("library_computed")] for source, records in groups.items()}
     return [{"source": source, "objects": len(records),
              "median_library_s": statistics.median(r["library_seconds"] for r in records),
              "mean_grasps": statistics.mean(r["grasps"] for r in records)}
-            for source, records in sorted(groups.items())]
+            for source, records in sorted(groups.items()) if records]
 
 
 def main() -> None:

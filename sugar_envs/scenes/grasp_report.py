@@ -82,13 +82,16 @@ def check_object(job) -> dict:
     """Library and lift check of one object (runs in a worker)."""
     obj, library_size, verify, folder = job
     from sugar_envs.scenes.generate import library_seed, object_mesh
-    from sugar_envs.scenes.grasps import grasp_library
+    from sugar_envs.scenes.grasps import grasp_library, library_path
 
+    mesh, seed = object_mesh(obj), library_seed(obj.key)
+    computed = not library_path(obj.key, mesh, library_size, seed, cache=folder).exists()
     start = time.perf_counter()
-    library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key), cache=folder)
+    library = grasp_library(obj.key, mesh, library_size, seed, cache=folder)
     library_seconds = time.perf_counter() - start
     record = {"key": obj.key, "object_digest": object_digest(obj), "source": obj.source, "category": obj.category,
-              "split": obj.split, "grasps": len(library), "library_seconds": round(library_seconds, 3)}
+              "split": obj.split, "grasps": len(library), "library_seconds": round(library_seconds, 3),
+              "library_computed": computed}
     if verify:
         from sugar_envs.scenes.grasp_check import verify_library
 
@@ -136,15 +139,16 @@ def summary_by_source(report: dict[str, dict]) -> str:
         group = record["source"] if record["category"] != "blob" else "pybullet blobs"
         groups[group if group != "pybullet" else "pybullet named"].append(record)  # libero stays its own
     lines = [f"{'source':<16} {'objects':>7} {'no grasp':>8} {'grasps/object':>13} {'lifted':>14} "
-             f"{'s/object':>8}"]
+             f"{'s/object':>8}"]  # seconds of the libraries this report computed (not read from the cache)
     for name in sorted(groups):
         records = groups[name]
         tested = sum(r.get("verified", {}).get("tested", 0) for r in records)
         lifted = sum(r.get("verified", {}).get("lifted", 0) for r in records)
         rate = f"{lifted}/{tested} {100 * lifted / tested:.0f}%" if tested else "not verified"
-        seconds = np.median([r["library_seconds"] for r in records])
+        computed = [r["library_seconds"] for r in records if r.get("library_computed")]
+        seconds = f"{np.median(computed):>8.2f}" if computed else f"{'cached':>8}"
         lines.append(f"{name:<16} {len(records):>7} {sum(r['grasps'] == 0 for r in records):>8} "
-                     f"{np.mean([r['grasps'] for r in records]):>13.0f} {rate:>14} {seconds:>8.2f}")
+                     f"{np.mean([r['grasps'] for r in records]):>13.0f} {rate:>14} {seconds}")
     return "\n".join(lines)
 
 
