@@ -134,23 +134,32 @@ class PointEncoder(nn.Module):
         self.blocks = nn.ModuleList(Block(config.dim, config.heads, config.mlp_ratio, r) for r in rates)
         self.norm = nn.LayerNorm(config.dim)
 
-    def forward(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
-                group_idx: torch.Tensor | None = None) -> Encoding:
-        """Points (B, N, 6) normalised xyz + rgb; centre_idx (B, G), group_idx (B, G, S) or None to compute."""
+    def group(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
+              group_idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points (B, N, 6) normalised xyz + rgb; centre_idx (B, G), group_idx (B, G, S) or None to compute ->
+        centres (B, G, 3) and groups (B, G, S, 6): xyz relative to the group centre, rgb absolute."""
         if centre_idx is None or group_idx is None:
             centre_idx, group_idx = group_cloud_torch(points[..., :3], self.config.num_groups,
                                                       self.config.group_size)
         b, g, s = group_idx.shape
         centres = torch.gather(points[..., :3], 1, centre_idx[..., None].expand(-1, -1, 3))  # B G 3
         members = torch.gather(points, 1, group_idx.reshape(b, g * s, 1).expand(-1, -1, 6)).view(b, g, s, 6)
-        # xyz relative to the group centre, rgb absolute
-        groups = torch.cat([members[..., :3] - centres[:, :, None], members[..., 3:]], dim=-1)
+        return centres, torch.cat([members[..., :3] - centres[:, :, None], members[..., 3:]], dim=-1)
+
+    def encode(self, centres: torch.Tensor, groups: torch.Tensor) -> Encoding:
+        """Tokens of the given groups only, centres (B, G', 3) and groups (B, G', S, 6): all of a cloud's groups,
+        or the visible ones in masked point modelling (the masked ones never enter)."""
         x, pos = self.tokenizer(groups), self.pos_embed(centres)
         layers = []
         for block in self.blocks:
             x = block(x + pos)
             layers.append(x)
         return Encoding(centres=centres, layers=layers, features=self.norm(x))
+
+    def forward(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
+                group_idx: torch.Tensor | None = None) -> Encoding:
+        """Points (B, N, 6) normalised xyz + rgb; centre_idx (B, G), group_idx (B, G, S) or None to compute."""
+        return self.encode(*self.group(points, centre_idx, group_idx))
 
 
 class PromptDecoder(nn.Module):

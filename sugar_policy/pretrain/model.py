@@ -1,0 +1,213 @@
+"""SUGAR's pre-training network: the policy's point encoder and layer-aligned prompt decoder with the heads of the
+five pre-training tasks.
+
+The encoder, decoder, ``text_proj`` and ``text_pos`` carry the same names and shapes as in ``SugarPolicy``, so a
+policy loads them from a pre-trained checkpoint by name and shape; every head here is pre-training only.
+
+- masked point modelling (MPM): the visible groups alone are encoded; a small transformer decoder takes their
+  tokens plus a learned mask token at every masked centre and predicts each masked group's S points;
+- cross-modal learning (CML): [img] and [txt] prompt tokens through the decoder, each projected to its teacher's
+  feature size (the image head exists only when an image teacher is configured);
+- grasp pose synthesis (GPS): group tokens interpolated to every point (3-NN), a per-point MLP to a grasp logit,
+  an offset to the grasp position and a 6D rotation;
+- instance segmentation (INS): learned object queries through the decoder; mask logits are dot products of the
+  queries' mask embeddings with the per-point features, plus an objectness logit and a feature per query;
+- referring-expression grounding (REG): a [ref] token followed by the expression's text tokens; its output's dot
+  products with the per-point features are the target mask's logits.
+
+Everything works in the network's normalised frame (xyz (p - c) / r, rgb * 2 - 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+
+from sugar_policy.model.config import ModelConfig
+from sugar_policy.model.transformer import Block, Encoding, PointEncoder, PromptDecoder, init_weights
+from sugar_policy.pretrain.losses import interpolate_features
+from sugar_policy.strict import reject_unknown_keys
+
+
+@dataclass(frozen=True)
+class PretrainHeadsConfig:
+    """Sizes of the pre-training heads."""
+
+    mpm_depth: int = 4
+    """Blocks of the masked-point decoder (the paper's 4)."""
+    num_queries: int = 30
+    """Object queries of instance segmentation (the paper's 30)."""
+    text_teacher_dim: int = 384
+    """Feature size of the text teacher (MiniLM sentence embeddings: 384)."""
+    image_teacher_dim: int | None = None
+    """Feature size of the image teacher (OpenCLIP ViT-bigG-14: 1280); None: no image head."""
+
+    def __post_init__(self) -> None:
+        for name in ("mpm_depth", "num_queries", "text_teacher_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if self.image_teacher_dim is not None and (isinstance(self.image_teacher_dim, bool)
+                                                   or not isinstance(self.image_teacher_dim, int)
+                                                   or self.image_teacher_dim < 1):
+            raise ValueError(f"image_teacher_dim must be None or an int >= 1, got {self.image_teacher_dim!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> PretrainHeadsConfig:
+        reject_unknown_keys(cls, values, "pre-training heads config")
+        return cls(**values)
+
+
+def mlp(dim_in: int, dim_hidden: int, dim_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim_in, dim_hidden), nn.GELU(), nn.Linear(dim_hidden, dim_out))
+
+
+@dataclass
+class MaskedPrediction:
+    """What masked point modelling predicts and what it must match."""
+
+    pred: torch.Tensor
+    """(B, M, S, 6) predicted points of each masked group: xyz relative to its centre, rgb."""
+    target: torch.Tensor
+    """(B, M, S, 6) the masked groups as they are."""
+
+
+@dataclass
+class InstancePrediction:
+    """Per query: mask logits over the points, an objectness logit and a feature."""
+
+    mask_logits: torch.Tensor
+    """(B, Q, N)."""
+    objectness_logits: torch.Tensor
+    """(B, Q)."""
+    features: torch.Tensor
+    """(B, Q, F) in the text teacher's space."""
+
+
+@dataclass
+class GraspPrediction:
+    """Per point: whether it has a grasp, the grasp position relative to the point and its 6D rotation."""
+
+    logit: torch.Tensor
+    """(B, N)."""
+    offset: torch.Tensor
+    """(B, N, 3) normalised coordinates."""
+    rot6d: torch.Tensor
+    """(B, N, 6): the first two columns of the rotation (``losses.rotation_from_6d``)."""
+
+
+class SugarPretrainModel(nn.Module):
+    """The point encoder and prompt decoder of the policy with SUGAR's five pre-training heads."""
+
+    def __init__(self, config: ModelConfig, heads: PretrainHeadsConfig | None = None):
+        super().__init__()
+        self.config = config
+        self.heads = heads or PretrainHeadsConfig()
+        d = config.dim
+        self.encoder = PointEncoder(config)
+        self.decoder = PromptDecoder(config, self.encoder.norm)
+        self.text_proj = nn.Linear(config.text_dim, d)
+        self.text_pos = nn.Parameter(torch.zeros(1, config.max_text_tokens, d))
+        # masked point modelling
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, d))
+        self.mpm_pos = mlp(3, 128, d)
+        self.mpm_blocks = nn.ModuleList(Block(d, config.heads, config.mlp_ratio, 0.0)
+                                        for _ in range(self.heads.mpm_depth))
+        self.mpm_norm = nn.LayerNorm(d)
+        self.mpm_head = nn.Linear(d, config.group_size * 6)
+        # cross-modal learning: [img], [txt]
+        self.cml_tokens = nn.Parameter(torch.zeros(1, 2, d))
+        self.cml_pos = nn.Parameter(torch.zeros(1, 2, d))
+        self.txt_head = nn.Linear(d, self.heads.text_teacher_dim)
+        self.img_head = (nn.Linear(d, self.heads.image_teacher_dim) if self.heads.image_teacher_dim else None)
+        # grasp pose synthesis
+        self.grasp_head = mlp(d, d, 1 + 3 + 6)
+        # instance segmentation
+        self.queries = nn.Parameter(torch.zeros(1, self.heads.num_queries, d))
+        self.query_pos = nn.Parameter(torch.zeros(1, self.heads.num_queries, d))
+        self.mask_embed = mlp(d, d, d)
+        self.objectness = nn.Linear(d, 1)
+        self.query_feature = nn.Linear(d, self.heads.text_teacher_dim)
+        # referring-expression grounding
+        self.ref_token = nn.Parameter(torch.zeros(1, 1, d))
+        self.ref_pos = nn.Parameter(torch.zeros(1, 1, d))
+        self.ref_embed = mlp(d, d, d)
+        self.apply(init_weights)
+        for parameter in (self.text_pos, self.mask_token, self.cml_tokens, self.cml_pos, self.queries,
+                          self.query_pos, self.ref_token, self.ref_pos):
+            nn.init.trunc_normal_(parameter, std=0.02)
+
+    # ------------------------------------------------------------------ shared
+    def encode(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
+               group_idx: torch.Tensor | None = None) -> Encoding:
+        """Every group of points (B, N, 6)."""
+        return self.encoder(points, centre_idx, group_idx)
+
+    def point_features(self, points: torch.Tensor, encoding: Encoding) -> torch.Tensor:
+        """(B, N, d): the last layer's group tokens interpolated to every point (3-NN inverse distance)."""
+        return interpolate_features(points[..., :3], encoding.centres, encoding.features)
+
+    # ------------------------------------------------------------------ tasks
+    def masked_points(self, points: torch.Tensor, mask: torch.Tensor, centre_idx: torch.Tensor | None = None,
+                      group_idx: torch.Tensor | None = None) -> tuple[MaskedPrediction, Encoding]:
+        """Masked point modelling of points (B, N, 6) with groups ``mask`` (B, G) True = hidden (the same count
+        per sample); also returns the encoding of the visible groups (CML reads it, as SUGAR's code does)."""
+        centres, groups = self.encoder.group(points, centre_idx, group_idx)
+        counts = mask.sum(dim=1)
+        if not bool((counts == counts[0]).all()):
+            raise ValueError("every sample must mask the same number of groups")
+        b, g = mask.shape
+        order = torch.argsort(mask.to(torch.int8), dim=1, stable=True)  # visible first, in group order
+        visible_idx, masked_idx = order[:, : g - int(counts[0])], order[:, g - int(counts[0]):]
+
+        def take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+            shape = index.shape + values.shape[2:]
+            flat = index.reshape(b, -1, *([1] * (values.dim() - 2))).expand(-1, -1, *values.shape[2:])
+            return torch.gather(values, 1, flat).reshape(shape)
+
+        encoding = self.encoder.encode(take(centres, visible_idx), take(groups, visible_idx))
+        masked_centres = take(centres, masked_idx)
+        tokens = torch.cat([encoding.features, self.mask_token.expand(b, masked_idx.shape[1], -1)], dim=1)
+        pos = self.mpm_pos(torch.cat([encoding.centres, masked_centres], dim=1))
+        for block in self.mpm_blocks:
+            tokens = block(tokens + pos)
+        out = self.mpm_head(self.mpm_norm(tokens[:, visible_idx.shape[1]:]))
+        pred = out.view(b, masked_idx.shape[1], self.config.group_size, 6)
+        return MaskedPrediction(pred=pred, target=take(groups, masked_idx)), encoding
+
+    def cross_modal(self, encoding: Encoding) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """([img] projection (B, F_img) or None, [txt] projection (B, F_txt)) of an encoding."""
+        b = encoding.features.shape[0]
+        out = self.decoder(self.cml_tokens.expand(b, -1, -1), self.cml_pos.expand(b, -1, -1), encoding)
+        image = self.img_head(out[:, 0]) if self.img_head is not None else None
+        return image, self.txt_head(out[:, 1])
+
+    def grasps(self, point_features: torch.Tensor) -> GraspPrediction:
+        """Per-point grasp predictions from point features (B, N, d)."""
+        out = self.grasp_head(point_features)
+        return GraspPrediction(logit=out[..., 0], offset=out[..., 1:4], rot6d=out[..., 4:10])
+
+    def instances(self, encoding: Encoding, point_features: torch.Tensor) -> InstancePrediction:
+        b = point_features.shape[0]
+        out = self.decoder(self.queries.expand(b, -1, -1), self.query_pos.expand(b, -1, -1), encoding)
+        mask_logits = torch.einsum("bqd,bnd->bqn", self.mask_embed(out), point_features)
+        return InstancePrediction(mask_logits=mask_logits, objectness_logits=self.objectness(out)[..., 0],
+                                  features=self.query_feature(out))
+
+    def ground(self, encoding: Encoding, point_features: torch.Tensor, text: torch.Tensor,
+               text_padding: torch.Tensor) -> torch.Tensor:
+        """(B, N) mask logits of the expressions' targets from text tokens (B, L, Dt), padding (B, L) True = pad;
+        one expression per cloud (repeat a cloud's encoding for several)."""
+        b, length = text.shape[:2]
+        if length > self.config.max_text_tokens:
+            raise ValueError(f"expression of {length} tokens exceeds max_text_tokens {self.config.max_text_tokens}")
+        tokens = torch.cat([self.ref_token.expand(b, -1, -1), self.text_proj(text)], dim=1)
+        pos = torch.cat([self.ref_pos.expand(b, -1, -1), self.text_pos[:, :length].expand(b, -1, -1)], dim=1)
+        padding = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=text.device), text_padding], dim=1)
+        ref = self.decoder(tokens, pos, encoding, padding)[:, 0]
+        return torch.einsum("bd,bnd->bn", self.ref_embed(ref), point_features)
