@@ -37,8 +37,10 @@ TABLE_POSE = sapien.Pose(p=[-0.12, 0, -0.9196429], q=euler2quat(0, 0, np.pi / 2)
 TABLE_SCALE = 1.75
 """ManiSkill's ``TableSceneBuilder``: a box collision and the ``table.glb`` visual, top at z = 0."""
 MAX_CAMERAS = 3
-POOL_SIZE = 256
+POOL_SIZE = 512
 """Most object visuals kept built in the render scene (least recently used ones are removed)."""
+MAX_ENTITY_ID = 30_000
+"""Entity ids must fit the signed 16-bit segmentation channel of the ``minimal`` shader's pictures."""
 PARK_DEPTH = -50.0
 """z (m) where unused pooled visuals wait, far outside every camera's view."""
 DROP_CENTRE_LOW, DROP_CENTRE_HIGH = np.array([-0.15, -0.2]), np.array([0.2, 0.2])
@@ -238,12 +240,23 @@ def settled_poses(objects: list[CatalogueObject], rng: np.random.Generator, sett
 
 
 class RenderStage:
-    """One render scene per process: the table, ``MAX_CAMERAS`` cameras and a pool of object visuals."""
+    """One render scene per process: the table, ``MAX_CAMERAS`` cameras and a pool of object visuals.
 
-    def __init__(self, image_size: int):
+    The ``minimal`` shader writes each pixel's entity id into a signed 16-bit channel, and every entity built gets
+    a new id, so a long-lived scene that keeps building visuals runs out of ids (after about 18k samples a worker
+    saw no object at all). The scene is therefore rebuilt before an id would pass ``max_entity_id``; a picture
+    depends only on the poses, so the samples stay the same."""
+
+    def __init__(self, image_size: int, max_entity_id: int = MAX_ENTITY_ID):
         sapien.render.set_camera_shader_dir("minimal")
         sapien.render.set_picture_format("Color", "r8g8b8a8unorm")
         sapien.render.set_picture_format("PositionSegmentation", "r16g16b16a16sint")
+        self.image_size = image_size
+        self.max_entity_id = max_entity_id
+        self.rebuilds = 0
+        self._build_scene()
+
+    def _build_scene(self) -> None:
         from sugar_envs.scenes.generate import SHOULDER_FOV
 
         self.scene = sapien.Scene()
@@ -251,11 +264,17 @@ class RenderStage:
         self.scene.set_ambient_light([0.3, 0.3, 0.3])
         self.scene.add_directional_light([1, 1, -1], [1, 1, 1])
         self.scene.add_directional_light([0, 0, -1], [1, 1, 1])
-        table_builder(self.scene, visual=True).build_kinematic(name="table")
-        self.cameras = [self.scene.add_camera(f"camera_{k}", image_size, image_size, SHOULDER_FOV, 0.01, 4.0)
-                        for k in range(MAX_CAMERAS)]
-        self.image_size = image_size
+        self.last_id = table_builder(self.scene, visual=True).build_kinematic(name="table").per_scene_id
+        self.cameras = [self.scene.add_camera(f"camera_{k}", self.image_size, self.image_size, SHOULDER_FOV, 0.01,
+                                              4.0) for k in range(MAX_CAMERAS)]
         self.pool: OrderedDict[str, sapien.Entity] = OrderedDict()
+
+    def prepare(self, objects: list[CatalogueObject]) -> None:
+        """Rebuild the scene first if building the missing visuals could pass the id limit."""
+        missing = sum(obj.key not in self.pool for obj in objects)
+        if self.last_id + missing + MAX_CAMERAS >= self.max_entity_id:
+            self._build_scene()
+            self.rebuilds += 1
 
     def visual(self, obj: CatalogueObject) -> sapien.Entity:
         if obj.key in self.pool:
@@ -268,11 +287,13 @@ class RenderStage:
         add_object_visual(builder, obj)
         builder.initial_pose = sapien.Pose(p=[0, 0, PARK_DEPTH])
         entity = builder.build_kinematic(name=obj.key)
+        self.last_id = max(self.last_id, entity.per_scene_id)
         self.pool[obj.key] = entity
         return entity
 
     def render(self, objects: list[CatalogueObject], poses: list[np.ndarray],
                camera_poses: list[np.ndarray]) -> Rendered:
+        self.prepare(objects)
         shown = [self.visual(obj) for obj in objects]
         for entity in self.pool.values():
             entity.set_pose(sapien.Pose(p=[0, 0, PARK_DEPTH]))

@@ -166,3 +166,21 @@ def test_the_largest_object_alone_starts_inside_its_walls():
     for seed in range(5):  # its room to move is 0 up to rounding: never a negative range
         poses = settled_poses([bowl], np.random.default_rng(seed), 50, np.zeros(2))
         assert np.abs(poses[0][:2, 3]).max() <= spread_radius([bowl])
+
+
+def test_render_scene_is_rebuilt_before_entity_ids_overflow(grasp_cache):
+    from sugar_envs.scenes import generate
+    from sugar_envs.scenes.simulate import RenderStage
+
+    made = [make_sample(OPTIONS, 9, i, grasp_cache=grasp_cache) for i in range(4)]
+    previous = generate._stages.get(OPTIONS.image_size)
+    stage = generate._stages[OPTIONS.image_size] = RenderStage(OPTIONS.image_size, max_entity_id=16)
+    try:
+        again = [make_sample(OPTIONS, 9, i, grasp_cache=grasp_cache) for i in range(4)]
+    finally:
+        if previous is not None:
+            generate._stages[OPTIONS.image_size] = previous
+    assert stage.rebuilds >= 1
+    for a, b in zip(made, again, strict=True):
+        np.testing.assert_array_equal(a["points"], b["points"])
+        np.testing.assert_array_equal(a["instance_id"], b["instance_id"])
