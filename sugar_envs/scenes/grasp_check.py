@@ -52,7 +52,7 @@ import sapien  # the package's __init__ configured Vulkan before this (unused he
 
 from sugar_envs.scenes.catalogue import CatalogueObject
 from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, GraspSet
-from sugar_envs.scenes.simulate import add_object_collision
+from sugar_envs.scenes.simulate import add_object_collision, configure_physics
 
 TCP_IN_HAND = 0.1034
 """z (m) of the TCP in the ``panda_hand`` link frame (``panda_hand_tcp_joint``); the axes are the same."""
@@ -250,6 +250,7 @@ def _opening(hand) -> float:
 def lift_trial(obj: CatalogueObject, tcp_pose: np.ndarray, width: float,
                config: LiftCheckConfig = LiftCheckConfig()) -> LiftOutcome:
     """Simulate one grasp (4x4 TCP pose in the object frame, contact distance ``width`` m) in a fresh scene."""
+    configure_physics()  # the same PhysX settings whatever ran before in this process
     scene = sapien.Scene([sapien.physx.PhysxCpuSystem()])
     scene.set_timestep(config.timestep)
     _, body = _object_body(scene, obj, config)

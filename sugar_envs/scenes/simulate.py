@@ -209,6 +209,19 @@ def camera_points(camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return world.astype(np.float32), rgb, position[..., 3][valid].astype(np.int32)
 
 
+def configure_physics() -> None:
+    """Set PhysX's process-wide settings to SAPIEN's defaults before every drop. ManiSkill envs change them for
+    the whole process (solver iterations, contact offsets, materials, gravity), and a sample must not depend on
+    what else ran in its process (found when the test suite's envs ran before the corpus tests)."""
+    physx = sapien.physx
+    physx.set_scene_config(gravity=np.array([0.0, 0.0, -9.81], np.float32), bounce_threshold=2.0, enable_pcm=True,
+                           enable_tgs=True, enable_ccd=False, enable_enhanced_determinism=False,
+                           enable_friction_every_iteration=True, cpu_workers=0)
+    physx.set_shape_config(contact_offset=0.01, rest_offset=0.0)
+    physx.set_body_config(solver_position_iterations=10, solver_velocity_iterations=1, sleep_threshold=0.005)
+    physx.set_default_material(static_friction=0.3, dynamic_friction=0.3, restitution=0.1)
+
+
 def settled_poses(objects: list[CatalogueObject], rng: np.random.Generator, settle_steps: int,
                   centre: np.ndarray) -> list[np.ndarray]:
     """Drop ``objects`` around ``centre`` in a fresh physics scene and return their settled (4, 4) poses.
@@ -217,6 +230,7 @@ def settled_poses(objects: list[CatalogueObject], rng: np.random.Generator, sett
     PhysX push bodies apart hard enough to fling them through the walls."""
     from sugar_envs.scenes.generate import random_quaternion
 
+    configure_physics()
     scene = sapien.Scene([sapien.physx.PhysxCpuSystem()])
     scene.set_timestep(TIMESTEP)
     table_builder(scene, visual=False).build_kinematic(name="table")

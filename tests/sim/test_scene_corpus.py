@@ -184,3 +184,16 @@ def test_render_scene_is_rebuilt_before_entity_ids_overflow(grasp_cache):
     for a, b in zip(made, again, strict=True):
         np.testing.assert_array_equal(a["points"], b["points"])
         np.testing.assert_array_equal(a["instance_id"], b["instance_id"])
+
+
+def test_samples_do_not_depend_on_physx_settings_left_by_other_code(grasp_cache):
+    import sapien
+
+    before = make_sample(OPTIONS, 4, 0, grasp_cache=grasp_cache)
+    # what a ManiSkill env does to the whole process when it builds its scene
+    sapien.physx.set_body_config(solver_position_iterations=25, solver_velocity_iterations=3, sleep_threshold=0.01)
+    sapien.physx.set_shape_config(contact_offset=0.02, rest_offset=0.0)
+    sapien.physx.set_default_material(static_friction=0.9, dynamic_friction=0.9, restitution=0.0)
+    after = make_sample(OPTIONS, 4, 0, grasp_cache=grasp_cache)
+    np.testing.assert_array_equal(before["points"], after["points"])
+    assert before["objects"] == after["objects"]
