@@ -318,12 +318,11 @@ def _some_vertices(mesh: trimesh.Trimesh) -> np.ndarray:
 
 class _Obstacles:
     """The hand's collision tests against some meshes: an exact one (FCL, per pose) and a vectorised pre-test.
-    ``split_parts`` makes each connected part its own FCL object and lets the pre-test treat closed parts as
-    solids; without it (scenes: faster to build) each mesh is one object."""
+    Each connected part is its own FCL object, and the pre-test treats closed parts as solids."""
 
-    def __init__(self, meshes: Sequence[trimesh.Trimesh], split_parts: bool = True):
-        bodies = [body for mesh in meshes for body in _bodies(mesh)] if split_parts else list(meshes)
-        self.solids = _Solids(bodies if split_parts else [])
+    def __init__(self, meshes: Sequence[trimesh.Trimesh]):
+        bodies = [body for mesh in meshes for body in _bodies(mesh)]
+        self.solids = _Solids(bodies)
         self.manager = _collision_manager(bodies)
         self.vertices = np.concatenate([_some_vertices(mesh) for mesh in meshes]) if meshes else np.zeros((0, 3))
 
@@ -566,9 +565,9 @@ def collision_free_in_scene(grasps_world: GraspSet, scene_meshes: Sequence[trime
         return free
     # no vectorised pre-test here: against a whole scene's vertices it cost more than the exact FCL checks it
     # saved (measured: same labels, 10-45% faster without it)
-    obstacles = _Obstacles(scene_meshes, split_parts=False)
+    manager = _collision_manager(list(scene_meshes))  # each mesh one FCL object
     for index in np.flatnonzero(free):
-        free[index] = not obstacles.collides(poses[index], float(widths[index]), clearance)
+        free[index] = not _hand_collides(manager, poses[index], float(widths[index]), clearance)
     return free
 
 
