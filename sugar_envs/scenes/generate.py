@@ -226,8 +226,10 @@ def sample_cloud(rendered, low, high, options: SceneOptions, keep_table: bool, r
     on_table = np.flatnonzero(instance == 0)
     if len(on_object) == 0:
         raise SampleDrawError("no object is visible in this sample (every camera missed them)")
-    table_count = min(len(on_table), int(round(options.table_share * options.num_points)) if keep_table else 0)
-    table_count = max(table_count, min(len(on_table), options.num_points - len(on_object)) if keep_table else 0)
+    table_count = 0
+    if keep_table:  # its share, or more where the objects have too few points for the rest
+        wanted = max(int(round(options.table_share * options.num_points)), options.num_points - len(on_object))
+        table_count = min(len(on_table), wanted)
     picked_table = on_table[rng.choice(len(on_table), size=table_count, replace=False)] if table_count else []
     picked_objects = on_object[sample_fixed(len(on_object), options.num_points - table_count, rng)]
     pick = rng.permutation(np.concatenate([picked_objects, np.asarray(picked_table, np.int64)]))

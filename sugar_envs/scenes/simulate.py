@@ -282,6 +282,8 @@ class RenderStage:
         self.cameras = [self.scene.add_camera(f"camera_{k}", self.image_size, self.image_size, SHOULDER_FOV, 0.01,
                                               4.0) for k in range(MAX_CAMERAS)]
         self.pool: OrderedDict[str, sapien.Entity] = OrderedDict()
+        self.shown: list[sapien.Entity] = []
+        """The visuals posed for the last picture (all others are parked)."""
 
     def prepare(self, objects: list[CatalogueObject]) -> None:
         """Rebuild the scene first if building the missing visuals could pass the id limit."""
@@ -308,9 +310,9 @@ class RenderStage:
     def render(self, objects: list[CatalogueObject], poses: list[np.ndarray],
                camera_poses: list[np.ndarray]) -> Rendered:
         self.prepare(objects)
-        shown = [self.visual(obj) for obj in objects]
-        for entity in self.pool.values():
+        for entity in self.shown:  # before building: an evicted visual leaves the scene then
             entity.set_pose(sapien.Pose(p=[0, 0, PARK_DEPTH]))
+        shown = self.shown = [self.visual(obj) for obj in objects]  # new visuals are built parked
         for entity, pose in zip(shown, poses, strict=True):
             entity.set_pose(sapien.Pose(pose))
         cameras = self.cameras[:len(camera_poses)]
