@@ -10,6 +10,7 @@ scenes    generate a pre-training corpus: objects dropped on the table, rendered
           referring expressions (resumable, any number of workers)
 scenes-inspect  summarise a corpus; --render draws samples (cloud, instances, grasps, expressions)
 grasps    compute every catalogue object's grasp library once and verify a sample by a simulated close-and-lift
+pretrain  SUGAR's pre-training of the encoder and prompt decoder on a scene corpus (five tasks, resumable)
 
 Every option comes from a config dataclass (tyro builds the parser from the types, defaults and field
 docstrings, so each default is written once, in the config).
@@ -31,6 +32,7 @@ from sugar_policy.bc.collect import CollectConfig
 from sugar_policy.bc.evaluate import EvalConfig
 from sugar_policy.bc.heldout import HeldoutConfig
 from sugar_policy.bc.train import TrainConfig
+from sugar_policy.pretrain.run import PretrainConfig
 
 LEGACY_FLAGS = {
     "train": {"--text-backend": "--text.backend", "--text-checkpoint": "--text.checkpoint",
@@ -45,6 +47,17 @@ class TrainCommand:
     """Behaviour-clone the SUGAR policy."""
 
     config: Annotated[TrainConfig, tyro.conf.arg(name="")]
+    resume: bool = False
+    """Continue the run in --out from its latest checkpoint (only --steps and --minutes may change)."""
+    threads: int | None = None
+    """Torch CPU threads (default: torch's choice)."""
+
+
+@dataclass(frozen=True)
+class PretrainCommand:
+    """Pre-train the SUGAR encoder and prompt decoder on a scene corpus."""
+
+    config: Annotated[PretrainConfig, tyro.conf.arg(name="")]
     resume: bool = False
     """Continue the run in --out from its latest checkpoint (only --steps and --minutes may change)."""
     threads: int | None = None
@@ -179,6 +192,24 @@ def run_train(command: TrainCommand) -> int:
     return 0
 
 
+def run_pretrain(command: PretrainCommand) -> int:
+    from sugar_policy.pretrain.run import pretrain
+
+    if command.threads is not None:
+        import torch
+
+        torch.set_num_threads(command.threads)
+    start = time.perf_counter()
+    try:
+        checkpoint = pretrain(command.config, resume=command.resume)
+    except KeyboardInterrupt:
+        print("\ninterrupted: run the same command with --resume to continue from the last checkpoint",
+              file=sys.stderr)
+        return 130
+    print(f"checkpoint {checkpoint} ({time.perf_counter() - start:.0f} s)")
+    return 0
+
+
 def _policy_tasks_out(config: EvalConfig | HeldoutConfig, folder: str):
     """The policy of ``config.checkpoint``, its tasks (default: those it was trained on) and the output directory
     (default: RUN/<folder>)."""
@@ -274,6 +305,7 @@ COMMANDS = {
     "scenes": (ScenesConfig, run_scenes),
     "scenes-inspect": (ScenesInspectCommand, run_scenes_inspect),
     "grasps": (GraspsConfig, run_grasps),
+    "pretrain": (PretrainCommand, run_pretrain),
 }
 
 

@@ -212,13 +212,23 @@ class Trainer:
 
     def fit(self, build: Callable[[], tuple[Dataset, torch.nn.Module]], collate: Callable, objective: Objective,
             save_model: Callable[[torch.nn.Module, Path, int], None], resume: bool = False,
-            no_decay_names: frozenset[str] = frozenset()) -> Path:
+            no_decay_names: frozenset[str] = frozenset(),
+            on_checkpoint: Callable[[torch.nn.Module, int], dict[str, float]] | None = None,
+            find_unused_parameters: bool = False) -> Path:
         """Seed, ``build()`` the dataset and model, train; returns the last checkpoint directory.
 
         ``save_model(model, directory, step)`` writes the model's part of a checkpoint; ``resume`` continues
-        from ``layout.latest()`` (weights, optimiser, schedule, RNG states, step). A dataset with a
-        ``sample_weights()`` method that returns a tensor is drawn from in proportion to it
-        (``WeightedEpochSampler``); otherwise (or when it returns None) each epoch is a shuffled pass.
+        from ``layout.latest()`` (weights, optimiser, schedule, RNG states, step). How batches are drawn:
+
+        - a dataset with ``batch_sampler(batch_size, seed, rank, world)`` returns a sampler of index lists (with
+          ``set_epoch``, and ``set_start`` so a resumed run continues mid-epoch where the interrupted one was);
+        - else one with a ``sample_weights()`` method that returns a tensor is drawn from in proportion to it
+          (``WeightedEpochSampler``);
+        - otherwise each epoch is a shuffled pass.
+
+        ``on_checkpoint(model, step)``, on rank 0 after each checkpoint, returns validation metrics, written to
+        ``validation.csv`` and TensorBoard. ``find_unused_parameters`` is DistributedDataParallel's (objectives
+        whose batches train different heads need it).
         """
         config, layout = self.config, self.layout
         seed_everything(config.seed)
@@ -228,21 +238,18 @@ class Trainer:
         step = 0
         if resume:
             step = self._restore(model, optimizer, scheduler)
-        trained = DistributedDataParallel(model) if self.world > 1 else model
-        weights = dataset.sample_weights() if hasattr(dataset, "sample_weights") else None
-        if weights is not None:
-            sampler = WeightedEpochSampler(weights, config.seed, self.rank, self.world)
-        else:
-            sampler = DistributedSampler(dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
-                                         seed=config.seed, drop_last=False)
-        loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate,
-                            num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size * self.world,
-                            persistent_workers=config.num_workers > 0)
+        trained = (DistributedDataParallel(model, find_unused_parameters=find_unused_parameters)
+                   if self.world > 1 else model)
+        loader, sampler = self._loader(dataset, collate)
         logger = MetricsLogger(layout, objective.metric_names, enabled=self.rank == 0,
                                resume_step=step if resume else None)
+        validation = (MetricsLogger(layout, None, enabled=self.rank == 0, resume_step=step if resume else None,
+                                    file_name="validation.csv", tag="val") if on_checkpoint else None)
         bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=self.rank != 0)
         start = time.perf_counter()
-        epoch = step // max(1, len(loader))  # a resumed run restarts its current epoch's (seeded) order
+        epoch = step // max(1, len(loader))  # a resumed run restarts its current epoch's (seeded) order ...
+        if hasattr(sampler, "set_start"):  # ... or continues it where it stopped
+            sampler.set_start(step - epoch * len(loader))
         model.train()
         done = step >= config.steps
         while not done:
@@ -259,19 +266,44 @@ class Trainer:
                 scheduler.step()
                 step += 1
                 bar.update(1)
+                logger.add({**scalars, "grad_norm": float(grad_norm), "lr": scheduler.get_last_lr()[0]})
                 if step % config.log_every == 0 or step == config.steps:
-                    logger.log(step, {**scalars, "grad_norm": float(grad_norm), "lr": scheduler.get_last_lr()[0]})
-                    bar.set_postfix(loss=f"{scalars[objective.metric_names[0]]:.4f}")
+                    means = logger.flush(step)
+                    bar.set_postfix(loss=f"{means.get(objective.metric_names[0], float('nan')):.4f}")
                 done = step >= config.steps or self._out_of_time(start)
                 if self.rank == 0 and (step % config.save_every == 0 or done):
                     self._save(model, optimizer, scheduler, step, save_model)
+                    if on_checkpoint is not None:
+                        model.eval()
+                        validation.add(on_checkpoint(model, step))
+                        validation.flush(step)
+                        model.train()
                 if done:
                     break
             epoch += 1
         bar.close()
         logger.close()
+        if validation is not None:
+            validation.close()
         self._check_ranks_agree(model)
         return layout.step_dir(step)
+
+    def _loader(self, dataset: Dataset, collate: Callable) -> tuple[DataLoader, Sampler]:
+        config = self.config
+        common = {"collate_fn": collate, "num_workers": config.num_workers,
+                  "persistent_workers": config.num_workers > 0}
+        if hasattr(dataset, "batch_sampler"):
+            sampler = dataset.batch_sampler(config.batch_size, config.seed, self.rank, self.world)
+            return DataLoader(dataset, batch_sampler=sampler, **common), sampler
+        weights = dataset.sample_weights() if hasattr(dataset, "sample_weights") else None
+        if weights is not None:
+            sampler = WeightedEpochSampler(weights, config.seed, self.rank, self.world)
+        else:
+            sampler = DistributedSampler(dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
+                                         seed=config.seed, drop_last=False)
+        loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler,
+                            drop_last=len(dataset) >= config.batch_size * self.world, **common)
+        return loader, sampler
 
     def _restore(self, model, optimizer, scheduler) -> int:
         """Load the latest checkpoint into the model, optimiser, schedule and RNGs; returns its step."""
@@ -324,44 +356,71 @@ class Trainer:
 
 
 class MetricsLogger:
-    """``metrics.csv`` (step, the objective's scalars, grad_norm, lr, seconds) and TensorBoard, on rank 0.
+    """A CSV (step, the metrics, seconds) and TensorBoard, on rank 0: each row holds every metric's mean over the
+    steps ``add``-ed since the last row that had it (empty where none had it: objectives whose batches train
+    different tasks).
 
-    Resuming from step S drops the rows (and TensorBoard points) logged after S by the interrupted run, which the
-    resumed run logs again."""
+    ``metric_names`` None: the columns are the first row's keys (a validation file). Resuming from step S drops
+    the rows (and TensorBoard points) logged after S by the interrupted run, which the resumed run logs again."""
 
-    def __init__(self, layout: RunLayout, metric_names: tuple[str, ...], enabled: bool,
-                 resume_step: int | None = None):
-        self.enabled = enabled
-        self.columns = ("step", *metric_names, "grad_norm", "lr", "seconds")
+    def __init__(self, layout: RunLayout, metric_names: tuple[str, ...] | None, enabled: bool,
+                 resume_step: int | None = None, file_name: str | None = None, tag: str = "train"):
+        self.enabled, self.tag, self.layout = enabled, tag, layout
+        self.path = layout.metrics if file_name is None else layout.root / file_name
+        self.columns = None if metric_names is None else ("step", *metric_names, "grad_norm", "lr", "seconds")
         self.start = time.perf_counter()
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+        self._csv_handle = None
         if not enabled:
             return
         from torch.utils.tensorboard import SummaryWriter
 
-        path = layout.metrics
-        kept = []
-        if resume_step is not None and path.exists():
-            with open(path, newline="") as handle:
-                kept = [row for row in list(csv.reader(handle))[1:] if row and int(row[0]) <= resume_step]
-        tmp = path.with_name(f".{path.name}.tmp")  # the kept rows replace the file in one rename
-        with open(tmp, "w", newline="") as handle:
-            csv.writer(handle).writerows([self.columns, *kept])
-        tmp.replace(path)
-        self._csv_handle = open(path, "a", newline="")  # noqa: SIM115  (closed in close())
-        self._csv = csv.writer(self._csv_handle)
+        self._kept = []
+        if resume_step is not None and self.path.exists():
+            with open(self.path, newline="") as handle:
+                rows = list(csv.reader(handle))
+            if rows and self.columns is None:
+                self.columns = tuple(rows[0])
+            self._kept = [row for row in rows[1:] if row and int(row[0]) <= resume_step]
+        if self.columns is not None:
+            self._open()
         purge = None if resume_step is None else resume_step + 1
         self._tb = SummaryWriter(str(layout.tensorboard), purge_step=purge)
 
-    def log(self, step: int, scalars: dict) -> None:
-        if not self.enabled:
-            return
-        seconds = time.perf_counter() - self.start
-        self._csv.writerow([step, *(f"{scalars[c]:.6g}" for c in self.columns[1:-1]), f"{seconds:.2f}"])
-        self._csv_handle.flush()
+    def _open(self) -> None:
+        tmp = self.path.with_name(f".{self.path.name}.tmp")  # the kept rows replace the file in one rename
+        with open(tmp, "w", newline="") as handle:
+            csv.writer(handle).writerows([self.columns, *self._kept])
+        tmp.replace(self.path)
+        self._csv_handle = open(self.path, "a", newline="")  # noqa: SIM115  (closed in close())
+        self._csv = csv.writer(self._csv_handle)
+
+    def add(self, scalars: dict[str, float]) -> None:
         for name, value in scalars.items():
-            self._tb.add_scalar(f"train/{name}", value, step)
+            if value is not None and math.isfinite(value):
+                self.sums[name] = self.sums.get(name, 0.0) + float(value)
+                self.counts[name] = self.counts.get(name, 0) + 1
+
+    def flush(self, step: int) -> dict[str, float]:
+        """Write one row of the means since the last row; returns them."""
+        means = {name: self.sums[name] / self.counts[name] for name in self.sums}
+        self.sums, self.counts = {}, {}
+        if not self.enabled:
+            return means
+        if self.columns is None:
+            self.columns = ("step", *means, "seconds")
+            self._open()
+        seconds = time.perf_counter() - self.start
+        cells = [f"{means[c]:.6g}" if c in means else "" for c in self.columns[1:-1]]
+        self._csv.writerow([step, *cells, f"{seconds:.2f}"])
+        self._csv_handle.flush()
+        for name, value in means.items():
+            self._tb.add_scalar(f"{self.tag}/{name}", value, step)
+        return means
 
     def close(self) -> None:
         if self.enabled:
-            self._csv_handle.close()
+            if self._csv_handle is not None:
+                self._csv_handle.close()
             self._tb.close()

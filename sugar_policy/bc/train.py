@@ -22,7 +22,7 @@ from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
-from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, resolve_policy_dir
+from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, resolve_weights_dir
 from sugar_policy.model.text import build_text_encoder
 from sugar_policy.strict import reject_unknown_keys
 from sugar_policy.trainer import Trainer, TrainerConfig, init_distributed
@@ -51,7 +51,11 @@ class TrainConfig:
     preset: str = "cpu"
     """Model preset: ``cpu`` (2.6 M parameters) or ``paper`` (65 M)."""
     init: str | None = None
-    """Saved policy or run whose parameters are loaded by name and shape before training (pre-trained weights)."""
+    """Pre-trained weights loaded by name and shape before training: a shipped checkpoint (``sugar-cpu``), a
+    pre-training run or checkpoint (``sugar-bc pretrain``), or a saved policy or training run."""
+    init_lr_scale: float = 0.4
+    """With ``init``, the run trains at this times the learning rate (SUGAR: 2e-5 pre-trained against 5e-5 from
+    scratch); the lr it trains at is what ``config.json`` records."""
     offset_penalty: float = 0.0
     """Weight of a penalty on the head's squared position offset (0 = SUGAR's loss); 0.01 kept a 10-demo run
     from fitting its targets through the offset with the heatmap off the target."""
@@ -96,6 +100,8 @@ class TrainConfig:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
         if self.drop_path is not None and not 0 <= self.drop_path < 1:
             raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
+        if not 0 < self.init_lr_scale <= 1:
+            raise ValueError(f"init_lr_scale must be in (0, 1], got {self.init_lr_scale}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -219,6 +225,12 @@ def check_resumable(layout: RunLayout, config: TrainConfig, resume: bool) -> boo
     return True
 
 
+def with_init_lr(config: TrainConfig) -> TrainConfig:
+    """``config`` training at ``init_lr_scale`` times its learning rate (a pre-trained start)."""
+    optim = replace(config.trainer.optim, lr=config.trainer.optim.lr * config.init_lr_scale)
+    return replace(config, trainer=replace(config.trainer, optim=optim))
+
+
 def train(config: TrainConfig, resume: bool = False) -> Path:
     """Train (or resume) a run on the demos in ``config.data``; returns the last checkpoint directory.
 
@@ -227,11 +239,12 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     if config.data is None:
         raise ValueError("TrainConfig.data is None: collect the demos first (sugar-bc collect, or sugar-bc train "
                          "without --data, which collects into the cache)")
+    if config.init is not None:
+        resolve_weights_dir(config.init)
+        config = with_init_lr(config)
     rank, world = init_distributed()
     layout = RunLayout(config.out)
     resume = check_resumable(layout, config, resume)
-    if config.init is not None:
-        resolve_policy_dir(config.init)
     trainer = Trainer(config.trainer, layout, rank, world)
     # built before seeding, as the text encoder's own loading may draw random numbers
     text_encoder = build_text_encoder(config.text)

@@ -28,6 +28,10 @@ from sugar_envs.options import EnvOptions
 from sugar_policy.model.config import ModelConfig, TextConfig
 
 POLICY_FILE = "policy.json"
+PRETRAINED_FILE = "pretrained.json"
+"""Marks a pre-training checkpoint (``sugar_policy.pretrain``): the encoder, decoder and heads' weights."""
+MARKER_FILES = (POLICY_FILE, PRETRAINED_FILE)
+"""A checkpoint directory is complete once one of these is written (after the weights)."""
 WEIGHTS_FILE = "model.safetensors"
 FORMAT_NAME = "sugar-policy"
 FORMAT_VERSION = 1
@@ -73,7 +77,7 @@ class RunLayout:
         if not pointer.exists():
             return None
         path = self.checkpoints / pointer.read_text().strip()
-        if not (path / POLICY_FILE).exists():
+        if not any((path / marker).exists() for marker in MARKER_FILES):
             raise FileNotFoundError(f"{pointer} names {path.name}, which is not a complete checkpoint")
         return path
 
@@ -88,7 +92,7 @@ class RunLayout:
         if not self.checkpoints.exists():
             return []
         return sorted(p for p in self.checkpoints.glob("step_*")
-                      if (p / POLICY_FILE).exists() and (p / WEIGHTS_FILE).exists()
+                      if any((p / m).exists() for m in MARKER_FILES) and (p / WEIGHTS_FILE).exists()
                       and (p / self.TRAINER_STATE).exists())
 
     def clear_unfinished(self) -> None:
@@ -171,12 +175,31 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     return policy.to(resolve_device(str(device)) if isinstance(device, str) else device).eval()
 
 
+def resolve_weights_dir(source: str | Path) -> Path:
+    """The directory of weights that ``--init`` names: a shipped checkpoint by name (``sugar-cpu``), a
+    pre-training run or checkpoint, or a saved policy, checkpoint or training run."""
+    from sugar_policy.pretrain.shipped import SHIPPED, shipped_dir
+
+    if str(source) in SHIPPED:
+        return shipped_dir(str(source))
+    path = Path(source)
+    if (path / PRETRAINED_FILE).exists() and (path / WEIGHTS_FILE).exists():
+        return path
+    if not path.exists():
+        raise FileNotFoundError(f"no policy, checkpoint, run or shipped checkpoint named {source} (shipped: "
+                                f"{', '.join(sorted(SHIPPED))})")
+    latest = RunLayout(path).latest() if path.is_dir() else None
+    if latest is not None and (latest / PRETRAINED_FILE).exists():
+        return latest
+    return resolve_policy_dir(path)
+
+
 def load_matching_parameters(model: torch.nn.Module, source: str | Path) -> dict:
-    """Load every parameter of the saved policy at ``source`` whose name and shape match (pre-trained weights);
-    report what loaded and what not."""
+    """Load every parameter of the weights at ``source`` (``resolve_weights_dir``) whose name and shape match
+    (pre-trained weights); report what loaded and what not."""
     from safetensors.torch import load_file
 
-    directory = resolve_policy_dir(source)
+    directory = resolve_weights_dir(source)
     state = load_file(str(directory / WEIGHTS_FILE))
     own = model.state_dict()
     # the file holds one name per shared tensor (the decoder's final norm is the encoder's): read it under both

@@ -211,3 +211,40 @@ class SugarPretrainModel(nn.Module):
         padding = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=text.device), text_padding], dim=1)
         ref = self.decoder(tokens, pos, encoding, padding)[:, 0]
         return torch.einsum("bd,bnd->bn", self.ref_embed(ref), point_features)
+
+    # ------------------------------------------------------------------ one batch
+    def forward(self, batch, mask_ratio: float = 0.6,
+                tasks: frozenset[str] = frozenset({"mpm", "cml", "ins", "reg", "gps"})) -> dict:
+        """The predictions of the ``tasks`` that ``batch`` (a ``PretrainBatch``) trains by its kind
+        (``data.TASKS_OF``):
+
+        - ``mpm`` (``MaskedPrediction``) and ``cml`` ((B, F_img) or None, (B, F_txt)) for single and multi;
+        - ``ins`` (``InstancePrediction``) and ``reg`` ((B, N) logits) for multi;
+        - ``gps`` (``GraspPrediction``) for grasp.
+
+        The masked groups (``mask_ratio`` of them, drawn from torch's global generator) differ per sample."""
+        points, centre_idx, group_idx = batch.points, batch.centre_idx, batch.group_idx
+        out = {}
+        wanted = {"single": {"mpm", "cml"}, "multi": {"mpm", "cml", "ins", "reg"}, "grasp": {"gps"}}[batch.kind]
+        wanted &= set(tasks)
+        if wanted & {"mpm", "cml"}:
+            b, g = centre_idx.shape
+            noise = torch.rand(b, g, device=points.device)
+            count = round(mask_ratio * g)
+            mask = torch.zeros(b, g, dtype=torch.bool, device=points.device)
+            mask.scatter_(1, noise.argsort(dim=1)[:, :count], True)
+            mpm, visible = self.masked_points(points, mask, centre_idx, group_idx)
+            if "mpm" in wanted:
+                out["mpm"] = mpm
+            if "cml" in wanted:
+                out["cml"] = self.cross_modal(visible)
+        if wanted & {"ins", "reg", "gps"}:
+            encoding = self.encode(points, centre_idx, group_idx)
+            features = self.point_features(points, encoding)
+            if "gps" in wanted:
+                out["gps"] = self.grasps(features)
+            if "ins" in wanted:
+                out["ins"] = self.instances(encoding, features)
+            if "reg" in wanted:
+                out["reg"] = self.ground(encoding, features, batch.expression_tokens, batch.expression_padding)
+        return out

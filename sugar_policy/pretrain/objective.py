@@ -1,0 +1,110 @@
+"""SUGAR's pre-training loss on a batch of one kind: the sum of its tasks' weighted losses.
+
+Every task's loss is back-propagated on multi-object batches, as the paper writes it (SUGAR's released code
+overwrites the scene batches' masked-point and cross-modal losses; we do not). Scalars of tasks a batch does not
+train are absent (the trainer averages each metric over the steps that have it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from sugar_policy.pretrain.losses import (
+    chamfer_with_colour,
+    cml_loss,
+    grasp_loss,
+    grounding_loss,
+    instance_losses,
+    match_instances,
+)
+from sugar_policy.strict import reject_unknown_keys
+
+TASK_NAMES = ("mpm", "cml", "ins", "reg", "gps")
+
+
+@dataclass(frozen=True)
+class PretrainLossConfig:
+    """Weights and settings of the five losses."""
+
+    mask_ratio: float = 0.6
+    """Share of groups hidden in masked point modelling (SUGAR: 0.6)."""
+    colour_weight: float = 0.05
+    """Weight of the colour error next to the xyz Chamfer distance (SUGAR: 0.05)."""
+    mpm: float = 1.0
+    """Weight of masked point modelling."""
+    cml: float = 1.0
+    """Weight of cross-modal learning."""
+    ins: float = 1.0
+    """Weight of instance segmentation (mask BCE + Dice + objectness + feature)."""
+    reg: float = 1.0
+    """Weight of referring-expression grounding (BCE + Dice)."""
+    gps: float = 1.0
+    """Weight of grasp pose synthesis (BCE + pose)."""
+    symmetric_grasps: bool = True
+    """Score a grasp's pose against the better of it and its half turn about the approach axis (False: plain L2)."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.mask_ratio < 1:
+            raise ValueError(f"mask_ratio must be in (0, 1), got {self.mask_ratio}")
+        for name in ("colour_weight", *TASK_NAMES):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> PretrainLossConfig:
+        reject_unknown_keys(cls, values, "pre-training loss config")
+        return cls(**values)
+
+
+class PretrainObjective:
+    """``objective(model, batch) -> (total, scalars)`` for the shared Trainer."""
+
+    metric_names = ("total", "mpm", "mpm_xyz", "mpm_colour", "cml", "ins", "ins_mask_bce", "ins_mask_dice",
+                    "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "gps", "gps_bce", "gps_pose")
+
+    def __init__(self, config: PretrainLossConfig):
+        self.config = config
+        self.tasks = frozenset(name for name in TASK_NAMES if getattr(config, name) > 0)
+        """Tasks of weight 0 are not computed (a single-task run, such as the scratch rows of pretrain-eval)."""
+        if not self.tasks:
+            raise ValueError("every task has weight 0: nothing to train")
+
+    def __call__(self, model: torch.nn.Module, batch) -> tuple[torch.Tensor, dict[str, float]]:
+        c = self.config
+        out = model(batch, mask_ratio=c.mask_ratio, tasks=self.tasks)
+        losses, scalars = {}, {}
+        if "mpm" in out:
+            losses["mpm"], parts = chamfer_with_colour(out["mpm"].pred, out["mpm"].target, c.colour_weight)
+            scalars.update(mpm_xyz=float(parts["xyz"].detach()), mpm_colour=float(parts["colour"].detach()))
+        if "cml" in out:
+            losses["cml"] = cml_loss(out["cml"][1], batch.teacher)
+        if "ins" in out:
+            ins = out["ins"]
+            matches = match_instances(ins.mask_logits, ins.objectness_logits, ins.features, batch.instance_masks,
+                                      batch.instance_features)
+            parts = instance_losses(ins.mask_logits, ins.objectness_logits, ins.features, batch.instance_masks,
+                                    batch.instance_features, matches)
+            losses["ins"] = sum(parts.values())
+            scalars.update({f"ins_{k}": float(v.detach()) for k, v in parts.items()})
+        if "reg" in out:
+            parts = grounding_loss(out["reg"], batch.expression_target, batch.expression_valid)
+            losses["reg"] = parts["bce"] + parts["dice"]
+            scalars.update(reg_bce=float(parts["bce"].detach()), reg_dice=float(parts["dice"].detach()))
+        if "gps" in out:
+            gps = out["gps"]
+            parts = grasp_loss(gps.logit, gps.offset, gps.rot6d, batch.points[..., :3], batch.grasp_valid,
+                               batch.grasp_pose, symmetric=c.symmetric_grasps)
+            losses["gps"] = parts["bce"] + parts["pose"]
+            scalars.update(gps_bce=float(parts["bce"].detach()), gps_pose=float(parts["pose"].detach()))
+        if not losses:
+            raise ValueError(f"a {batch.kind} batch trains none of the tasks of weight > 0 ({sorted(self.tasks)}): "
+                             f"give {batch.kind} batches no share in --mix")
+        total = sum(getattr(c, name) * loss for name, loss in losses.items())
+        scalars.update({name: float(loss.detach()) for name, loss in losses.items()}, total=float(total.detach()))
+        return total, scalars

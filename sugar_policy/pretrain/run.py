@@ -1,0 +1,244 @@
+"""``sugar-bc pretrain``: SUGAR's pre-training on a scene corpus, on the same Trainer as behaviour cloning.
+
+The run directory has the layout of a training run (``RunLayout``): ``config.json`` (this job's resolved
+``PretrainConfig`` and model config), ``checkpoints/step_*/`` (``model.safetensors`` + ``pretrained.json`` +
+``trainer_state.pt``), ``metrics.csv`` (per-task losses, averaged over each logging window), ``validation.csv``
+(per-task metrics on the validation corpora at every checkpoint) and ``tb/``. A pre-training checkpoint loads into
+a policy with ``sugar-bc train --init RUN``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Annotated
+
+import torch
+import tyro
+from safetensors.torch import save_model
+from tqdm import tqdm
+
+from sugar_envs.files import write_json_atomic
+from sugar_policy.bc.train import config_differences
+from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
+from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayout
+from sugar_policy.pretrain.batch import SamplePrepConfig
+from sugar_policy.pretrain.data import (
+    CorpusArrays,
+    GroupingSpec,
+    KindBatchSampler,
+    PretrainBatch,
+    PretrainDataset,
+    sub_corpus,
+)
+from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
+from sugar_policy.pretrain.objective import PretrainLossConfig, PretrainObjective
+from sugar_policy.pretrain.text_bank import TextBank
+from sugar_policy.strict import reject_unknown_keys
+from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig, init_distributed
+
+PRETRAIN_FORMAT = "sugar-pretrain"
+PRETRAIN_FORMAT_VERSION = 1
+NO_DECAY = frozenset({"text_pos", "mask_token", "cml_tokens", "cml_pos", "queries", "query_pos", "ref_token",
+                      "ref_pos"})
+"""Learned tokens of the pre-training model: no weight decay, like biases and norms."""
+RESUMABLE_CHANGES = ("steps", "minutes")
+
+
+def default_trainer() -> TrainerConfig:
+    # measured on 2 cores (README, "Pre-training"): ~0.5 s a step at batch 16 with the cpu preset: 8000 steps in about 70 minutes
+    return TrainerConfig(steps=8000, batch_size=16, save_every=1000, log_every=20,
+                         optim=OptimConfig(lr=3e-4, warmup_steps=500))
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """A pre-training run (saved as ``config.json`` in the run directory)."""
+
+    data: str
+    """Corpus folder with the sub-corpora ``single`` and ``multi`` (and ``val-single`` / ``val-multi`` for the
+    validation metric), as ``scripts/make_corpus.sh`` makes it."""
+    out: str
+    """Run directory."""
+    preset: str = "cpu"
+    """Model preset: ``cpu`` or ``paper`` (the policy's presets: the encoder and decoder load into it by name)."""
+    drop_path: float = 0.1
+    """Stochastic depth of the encoder and decoder (SUGAR pre-trains with 0.1)."""
+    stage1_share: float = 0.2
+    """Share of the steps in stage 1 (single objects, masked points + cross-modal) before stage 2 (all five)."""
+    mix: tuple[int, int, int] = (2, 1, 1)
+    """Stage 2's batches of single objects : multi-object scenes : grasp scenes (SUGAR: 2 : 1 : 1)."""
+    val_samples: int = 64
+    """Samples of each validation corpus scored at every checkpoint (0: no validation)."""
+    min_instance_points: int = 32
+    """Instances with fewer points are no segmentation targets (SUGAR: 32)."""
+    prep: SamplePrepConfig = field(default_factory=SamplePrepConfig)
+    """Plane kept or not, rotation about the vertical."""
+    loss: PretrainLossConfig = field(default_factory=PretrainLossConfig)
+    """The five losses' weights and settings."""
+    heads: PretrainHeadsConfig = field(default_factory=PretrainHeadsConfig)
+    """Sizes of the pre-training heads (the text teacher's size is the text encoder's)."""
+    text: TextConfig = field(default_factory=TextConfig)
+    """The frozen text encoder: teacher sentence embeddings and expression tokens (the policy's encoder)."""
+    trainer: Annotated[TrainerConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=default_trainer)
+    """Steps, batch, time budget, seed, optimiser."""
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if not 0 <= self.drop_path < 1:
+            raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
+        if not 0 <= self.stage1_share <= 1:
+            raise ValueError(f"stage1_share must be in [0, 1], got {self.stage1_share}")
+        if len(self.mix) != 3 or min(self.mix) < 0 or sum(self.mix) == 0:
+            raise ValueError(f"mix must be three counts >= 0 with a positive sum, got {self.mix}")
+        for name in ("val_samples", "min_instance_points"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+
+    @property
+    def stage1_steps(self) -> int:
+        return round(self.stage1_share * self.trainer.steps)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> PretrainConfig:
+        reject_unknown_keys(cls, values, "pretrain config")
+        values = dict(values)
+        values["mix"] = tuple(values.get("mix", (2, 1, 1)))
+        for key, kind in (("prep", SamplePrepConfig), ("loss", PretrainLossConfig), ("heads", PretrainHeadsConfig),
+                          ("text", TextConfig)):
+            if isinstance(values.get(key), dict):
+                reject_unknown_keys(kind, values[key], f"pretrain config {key}")
+                values[key] = kind(**values[key]) if key != "heads" else PretrainHeadsConfig.from_dict(values[key])
+        if isinstance(values.get("trainer"), dict):
+            values["trainer"] = TrainerConfig.from_dict(values["trainer"])
+        return cls(**values)
+
+
+def model_config_of(config: PretrainConfig, text_dim: int) -> ModelConfig:
+    return replace(PRESETS[config.preset], drop_path=config.drop_path, text_dim=text_dim)
+
+
+def save_pretrained_model(model: SugarPretrainModel, directory: Path, step: int, text: TextConfig) -> None:
+    """``model.safetensors`` first, then ``pretrained.json``, which marks the checkpoint complete."""
+    save_model(model, str(directory / WEIGHTS_FILE))
+    write_json_atomic(directory / PRETRAINED_FILE, {
+        "format": PRETRAIN_FORMAT, "format_version": PRETRAIN_FORMAT_VERSION, "model": model.config.to_dict(),
+        "heads": model.heads.to_dict(), "text": text.to_dict(), "step": step})
+
+
+def load_pretrained_model(path: str | Path, device: str = "cpu") -> SugarPretrainModel:
+    """The pre-training model of a checkpoint directory, a run (its latest checkpoint) or a shipped name."""
+    from safetensors.torch import load_model
+
+    from sugar_policy.model.pretrained import resolve_weights_dir
+
+    directory = resolve_weights_dir(path)
+    marker = directory / PRETRAINED_FILE
+    if not marker.exists():
+        raise ValueError(f"{directory} is not a pre-training checkpoint (no {PRETRAINED_FILE})")
+    payload = json.loads(marker.read_text())
+    if payload.get("format") != PRETRAIN_FORMAT or payload.get("format_version") != PRETRAIN_FORMAT_VERSION:
+        raise ValueError(f"{marker}: not a {PRETRAIN_FORMAT} v{PRETRAIN_FORMAT_VERSION} file")
+    model = SugarPretrainModel(ModelConfig.from_dict(payload["model"]), PretrainHeadsConfig.from_dict(payload["heads"]))
+    load_model(model, str(directory / WEIGHTS_FILE), strict=True)
+    model.text_config = TextConfig.from_dict(payload["text"])
+    model.step, model.source = payload["step"], directory
+    return model.to(device).eval()
+
+
+class PretrainData(PretrainDataset):
+    """The training dataset with its curriculum as the Trainer's batch sampler."""
+
+    def __init__(self, config: PretrainConfig, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.config = config
+
+    def batch_sampler(self, batch_size: int, seed: int, rank: int, world: int) -> KindBatchSampler:
+        return KindBatchSampler(self, batch_size, seed, self.config.stage1_steps, self.config.mix,
+                                steps_per_epoch=max(1, len(self) // (batch_size * world)), rank=rank, world=world)
+
+
+def check_resumable(layout: RunLayout, config: PretrainConfig, resume: bool) -> bool:
+    """As behaviour cloning's: a run without a checkpoint starts afresh; a resumed one keeps its config except
+    ``RESUMABLE_CHANGES`` and ``out``."""
+    if not layout.config.exists():
+        if resume:
+            raise FileNotFoundError(f"nothing to resume: {layout.root} holds no run ({RunLayout.CONFIG})")
+        return False
+    latest = layout.latest()
+    if latest is None:
+        tqdm.write(f"{layout.root} holds no checkpoint yet (killed before its first one?): starting it afresh")
+        return False
+    if not resume:
+        raise FileExistsError(f"{layout.root} already holds a run (latest checkpoint {latest.name}); use --resume "
+                              "or another --out")
+    payload = json.loads(layout.config.read_text())
+    saved = PretrainConfig.from_dict(payload["pretrain"])
+    allowed = replace(saved, out=config.out, trainer=replace(saved.trainer, **{k: getattr(config.trainer, k)
+                                                                                for k in RESUMABLE_CHANGES}))
+    if allowed != config:
+        raise ValueError(f"--resume with a config that differs from {layout.config} (only "
+                         f"{', '.join(RESUMABLE_CHANGES)} may change): {config_differences(allowed, config)}")
+    return True
+
+
+def corpus_strings(corpora: list[CorpusArrays], prompts: list[str]) -> tuple[set[str], set[str]]:
+    sentences, expressions = set(prompts), set()
+    for arrays in corpora:
+        more, exprs = arrays.strings()
+        sentences |= more
+        expressions |= exprs
+    return sentences, expressions
+
+
+def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
+    """Pre-train (or resume) a run; returns the last checkpoint directory. Every check runs before the run
+    directory is written."""
+    from sugar_policy.model.text import build_text_encoder
+    from sugar_policy.pretrain.metrics import Validator, category_prompts
+
+    rank, world = init_distributed()
+    layout = RunLayout(config.out)
+    resume = check_resumable(layout, config, resume)
+    train_corpora = {name: CorpusArrays(sub_corpus(config.data, name)) for name in ("single", "multi")}
+    val_corpora = {}
+    if config.val_samples:
+        val_corpora = {name: CorpusArrays(sub_corpus(config.data, f"val-{name}")) for name in ("single", "multi")}
+    prompts = category_prompts(train_corpora["single"].root)
+    encoder = build_text_encoder(config.text)
+    bank = TextBank.build(*corpus_strings([*train_corpora.values(), *val_corpora.values()], prompts), config.text,
+                          encoder=encoder)
+    if bank.feature_dim != config.heads.text_teacher_dim:
+        config = replace(config, heads=replace(config.heads, text_teacher_dim=bank.feature_dim))
+    model_config = model_config_of(config, encoder.feature_dim)
+    del encoder
+    grouping = GroupingSpec(model_config.num_points, model_config.num_groups, model_config.group_size)
+    dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
+                           config.min_instance_points)
+    validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
+    if rank == 0:
+        if not resume and layout.root.exists():
+            layout.clear_unfinished()
+        layout.root.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(layout.config, {"pretrain": config.to_dict(), "model": model_config.to_dict()})
+    trainer = Trainer(config.trainer, layout, rank, world)
+
+    def build() -> tuple[PretrainData, SugarPretrainModel]:
+        return dataset, SugarPretrainModel(model_config, config.heads)
+
+    def save(model: SugarPretrainModel, directory: Path, step: int) -> None:
+        save_pretrained_model(model, directory, step, config.text)
+
+    def validate(model: SugarPretrainModel, step: int) -> dict[str, float]:
+        with torch.no_grad():
+            return validator(model)
+
+    return trainer.fit(build, PretrainBatch.collate, PretrainObjective(config.loss), save, resume=resume,
+                       no_decay_names=NO_DECAY, on_checkpoint=validate if validator else None,
+                       find_unused_parameters=True)

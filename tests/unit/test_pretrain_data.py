@@ -1,0 +1,191 @@
+"""Pre-training data without a simulator: the in-memory corpus against the reader, the curriculum's batch kinds,
+resume mid-epoch, per-kind collation, the text bank's cache, and one step of every kind of batch."""
+
+import numpy as np
+import pytest
+import torch
+
+from sugar_policy.model.config import PRESETS, TextConfig
+from sugar_policy.pretrain import read_samples
+from sugar_policy.pretrain.batch import SamplePrepConfig
+from sugar_policy.pretrain.data import (
+    TASKS_OF,
+    CorpusArrays,
+    GroupingSpec,
+    KindBatchSampler,
+    PretrainBatch,
+    PretrainDataset,
+    interleave,
+    sub_corpus,
+)
+from sugar_policy.pretrain.model import SugarPretrainModel
+from sugar_policy.pretrain.objective import PretrainLossConfig, PretrainObjective
+from sugar_policy.pretrain.text_bank import TextBank, sentence_embedding
+from tests.unit.pretrain_corpus import write_pretrain_corpus
+
+
+class FakeBank(TextBank):
+    """Deterministic random features per string (no text encoder)."""
+
+    def __init__(self, dim=384):
+        super().__init__({}, {}, dim)
+
+    def sentence(self, text):
+        g = torch.Generator().manual_seed(sum(map(ord, text)))
+        return torch.randn(self.feature_dim, generator=g)
+
+    def expression(self, text):
+        g = torch.Generator().manual_seed(len(text))
+        return torch.randn(len(text.split()) + 2, self.feature_dim, generator=g)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    return write_pretrain_corpus(tmp_path_factory.mktemp("corpus"))
+
+
+@pytest.fixture(scope="module")
+def dataset(corpus):
+    cfg = PRESETS["cpu"]
+    arrays = {name: CorpusArrays(sub_corpus(corpus, name)) for name in ("single", "multi")}
+    return PretrainDataset(arrays, FakeBank(), GroupingSpec(cfg.num_points, cfg.num_groups, cfg.group_size),
+                           SamplePrepConfig(), seed=0)
+
+
+def test_corpus_arrays_match_the_reader(corpus):
+    arrays = CorpusArrays(corpus / "multi")
+    for i, sample in enumerate(read_samples(corpus / "multi")):
+        mine = arrays.sample(i)
+        np.testing.assert_array_equal(mine["points"], sample["points"])
+        np.testing.assert_array_equal(mine["instance_id"], sample["instance_id"])
+        np.testing.assert_array_equal(mine["grasps"]["valid"], sample["grasps"]["valid"])
+        np.testing.assert_array_equal(mine["grasps"]["pose"], sample["grasps"]["pose"])
+        assert mine["caption"] == sample["caption"]
+    assert len(arrays) == i + 1 == 8
+
+
+def test_a_missing_sub_corpus_is_named(tmp_path):
+    with pytest.raises(ValueError, match="no sub-corpus 'single'"):
+        sub_corpus(tmp_path, "single")
+
+
+def test_interleave_spreads_the_mix():
+    assert interleave((2, 1, 1)) == ("single", "multi", "grasp", "single")
+    assert interleave((1, 0, 0)) == ("single",)
+    assert sorted(interleave((3, 2, 1))) == sorted(["single"] * 3 + ["multi"] * 2 + ["grasp"])
+    with pytest.raises(ValueError):
+        interleave((0, 0, 0))
+
+
+def test_curriculum_kinds_and_repeatability(dataset):
+    sampler = KindBatchSampler(dataset, 2, seed=3, stage1_steps=3, mix=(2, 1, 1), steps_per_epoch=5)
+    sampler.set_epoch(0)
+    first = list(sampler)
+    kinds = [dataset.kind_of(batch[0])[0] for batch in first]
+    assert kinds == ["single", "single", "single", "single", "multi"]
+    for batch in first:
+        assert len({dataset.kind_of(k)[0] for k in batch}) == 1 and len(batch) == 2
+    sampler.set_epoch(1)
+    second = [dataset.kind_of(batch[0])[0] for batch in sampler]
+    assert second == ["grasp", "single", "single", "multi", "grasp"]  # steps 5..9 continue the cycle
+    sampler.set_epoch(0)
+    assert list(sampler) == first  # same seed and epoch: same batches
+
+
+def test_resuming_mid_epoch_continues_the_same_batches(dataset):
+    sampler = KindBatchSampler(dataset, 2, seed=1, stage1_steps=1, mix=(2, 1, 1), steps_per_epoch=6)
+    sampler.set_epoch(2)
+    whole = list(sampler)
+    sampler.set_start(4)
+    sampler.set_epoch(2)
+    assert list(sampler) == whole[4:]
+    assert list(sampler) == whole  # set_start holds for one pass only
+
+
+def test_ranks_share_kinds_and_split_samples(dataset):
+    ranks = [KindBatchSampler(dataset, 2, 0, 1, (1, 1, 1), 4, rank=r, world=2) for r in (0, 1)]
+    for a, b in zip(*[list(s) for s in ranks], strict=True):
+        assert dataset.kind_of(a[0])[0] == dataset.kind_of(b[0])[0]
+        assert not set(a) & set(b)
+
+
+def test_the_curriculum_refuses_a_kind_the_corpus_lacks(corpus):
+    cfg = PRESETS["cpu"]
+    arrays = {"single": CorpusArrays(corpus / "single")}
+    only_single = PretrainDataset(arrays, FakeBank(), GroupingSpec(cfg.num_points, cfg.num_groups, cfg.group_size),
+                                  SamplePrepConfig(), seed=0)
+    with pytest.raises(ValueError, match="needs multi batches"):
+        KindBatchSampler(only_single, 2, 0, 0, (2, 1, 0), 4)
+
+
+def test_items_are_repeatable_per_epoch(dataset):
+    dataset.set_epoch(0)
+    a, b = dataset[9], dataset[9]
+    dataset.set_epoch(1)
+    c = dataset[9]
+    dataset.set_epoch(0)
+    np.testing.assert_array_equal(a["points"], b["points"])
+    assert not np.array_equal(a["points"], c["points"])  # another epoch, another rotation
+
+
+def test_collated_kinds_carry_their_targets(dataset):
+    single = PretrainBatch.collate([dataset[0], dataset[1]])
+    assert single.kind == "single" and single.teacher.shape == (2, 384) and single.grasp_valid is None
+    start = dataset.offsets["multi"][0]
+    multi = PretrainBatch.collate([dataset[start], dataset[start + 1]])
+    assert multi.points.shape == (2, 4096, 6) and multi.centre_idx.shape == (2, 128)
+    assert multi.group_idx.shape == (2, 128, 32)
+    for masks, features in zip(multi.instance_masks, multi.instance_features, strict=True):
+        assert masks.shape[1] == 4096 and len(masks) == len(features) >= 3  # three objects (and the plane if kept)
+        assert not (masks.sum(0) > 1).any()  # an instance per point at most
+    assert multi.expression_valid.all() and multi.expression_target.any(1).all()
+    assert multi.expression_tokens.shape[:2] == multi.expression_padding.shape
+    grasp = PretrainBatch.collate([dataset[dataset.offsets["grasp"][0]]])
+    assert grasp.kind == "grasp" and grasp.grasp_pose.shape == (1, 4096, 4, 4) and grasp.grasp_valid.any()
+    with pytest.raises(ValueError, match="one kind"):
+        PretrainBatch.collate([dataset[0], dataset[start]])
+
+
+def test_every_kind_trains_its_tasks(dataset):
+    torch.manual_seed(0)
+    model = SugarPretrainModel(PRESETS["cpu"])
+    objective = PretrainObjective(PretrainLossConfig())
+    names = {"mpm": "mpm", "cml": "cml", "ins": "ins", "reg": "reg", "gps": "gps"}
+    for kind in ("single", "multi", "grasp"):
+        start = dataset.offsets[kind][0]
+        batch = PretrainBatch.collate([dataset[start], dataset[start + 1]])
+        model.zero_grad()
+        total, scalars = objective(model, batch)
+        total.backward()
+        trained = {names[t] for t in TASKS_OF[kind]}
+        assert trained <= set(scalars) and not ({"mpm", "cml", "ins", "reg", "gps"} - trained) & set(scalars)
+        assert np.isfinite(scalars["total"]) and scalars["total"] > 0
+        assert model.encoder.tokenizer.stage1[0].weight.grad.abs().sum() > 0
+
+
+def test_sentence_embeddings_have_unit_rms():
+    states = torch.randn(7, 384)
+    feature = sentence_embedding(states)
+    assert feature.pow(2).mean().sqrt().item() == pytest.approx(1.0, rel=1e-5)
+    assert torch.allclose(torch.nn.functional.normalize(feature, dim=0),
+                          torch.nn.functional.normalize(states.mean(0), dim=0), atol=1e-6)
+
+
+def test_text_bank_is_cached_and_reloaded(tmp_path):
+    class Counting:
+        """A text encoder that counts its calls."""
+
+        feature_dim = 8
+        calls = 0
+
+        def encode(self, texts):
+            Counting.calls += 1
+            return torch.ones(1, len(texts[0]), 8) * len(texts[0]), None
+
+    bank = TextBank.build({"a cube", "a red cup"}, {"the cup"}, TextConfig(), encoder=Counting(), cache=tmp_path)
+    assert Counting.calls == 3 and bank.expression("the cup").shape == (7, 8)
+    again = TextBank.build({"a cube", "a red cup"}, {"the cup"}, TextConfig(), encoder=Counting(), cache=tmp_path)
+    assert Counting.calls == 3  # read from the cache
+    assert torch.equal(again.sentence("a cube"), bank.sentence("a cube"))
+    with pytest.raises(KeyError, match="no sentence embedding"):
+        bank.sentence("a sphere")
