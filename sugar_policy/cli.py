@@ -11,6 +11,7 @@ scenes    generate a pre-training corpus: objects dropped on the table, rendered
 scenes-inspect  summarise a corpus; --render draws samples (cloud, instances, grasps, expressions)
 grasps    compute every catalogue object's grasp library once and verify a sample by a simulated close-and-lift
 pretrain  SUGAR's pre-training of the encoder and prompt decoder on a scene corpus (five tasks, resumable)
+pretrain-eval  a pre-trained checkpoint on held-out scenes: recognition, grounding, instances, grasps
 
 Every option comes from a config dataclass (tyro builds the parser from the types, defaults and field
 docstrings, so each default is written once, in the config).
@@ -32,6 +33,7 @@ from sugar_policy.bc.collect import CollectConfig
 from sugar_policy.bc.evaluate import EvalConfig
 from sugar_policy.bc.heldout import HeldoutConfig
 from sugar_policy.bc.train import TrainConfig
+from sugar_policy.pretrain.evaluate import PretrainEvalConfig
 from sugar_policy.pretrain.run import PretrainConfig
 
 LEGACY_FLAGS = {
@@ -210,6 +212,14 @@ def run_pretrain(command: PretrainCommand) -> int:
     return 0
 
 
+def run_pretrain_eval(config: PretrainEvalConfig) -> int:
+    from sugar_policy.pretrain.evaluate import evaluate_pretrained, format_report
+
+    print(format_report(evaluate_pretrained(config)))
+    print(f"wrote {config.out}")
+    return 0
+
+
 def _policy_tasks_out(config: EvalConfig | HeldoutConfig, folder: str):
     """The policy of ``config.checkpoint``, its tasks (default: those it was trained on) and the output directory
     (default: RUN/<folder>)."""
@@ -306,6 +316,7 @@ COMMANDS = {
     "scenes-inspect": (ScenesInspectCommand, run_scenes_inspect),
     "grasps": (GraspsConfig, run_grasps),
     "pretrain": (PretrainCommand, run_pretrain),
+    "pretrain-eval": (PretrainEvalConfig, run_pretrain_eval),
 }
 
 
@@ -345,6 +356,9 @@ def main(argv: list[str] | None = None) -> int:
         parsed = parse_command(name, argv[1:])
     except SystemExit as exit_:  # --help, or a bad option or value: tyro has printed why
         return int(exit_.code or 0)
+    except ValueError as error:  # a config's own check (__post_init__) refused a value
+        print(f"sugar-bc {name}: error: {error}", file=sys.stderr)
+        return 2
     try:
         return COMMANDS[name][1](parsed)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as error:  # CorpusError is a ValueError

@@ -290,8 +290,11 @@ class Trainer:
 
     def _loader(self, dataset: Dataset, collate: Callable) -> tuple[DataLoader, Sampler]:
         config = self.config
+        # its own generator: creating an iterator would otherwise draw from the global RNG (the workers' base
+        # seed), so a run resumed mid-epoch would continue from another RNG state than the uninterrupted one
         common = {"collate_fn": collate, "num_workers": config.num_workers,
-                  "persistent_workers": config.num_workers > 0}
+                  "persistent_workers": config.num_workers > 0,
+                  "generator": torch.Generator().manual_seed(config.seed)}
         if hasattr(dataset, "batch_sampler"):
             sampler = dataset.batch_sampler(config.batch_size, config.seed, self.rank, self.world)
             return DataLoader(dataset, batch_sampler=sampler, **common), sampler

@@ -47,7 +47,7 @@ RESUMABLE_CHANGES = ("steps", "minutes")
 
 
 def default_trainer() -> TrainerConfig:
-    # measured on 2 cores (README, "Pre-training"): ~0.5 s a step at batch 16 with the cpu preset: 8000 steps in about 70 minutes
+    # measured on 2 cores (README, "Pre-training"): ~0.5 s a step at batch 16 with the cpu preset
     return TrainerConfig(steps=8000, batch_size=16, save_every=1000, log_every=20,
                          optim=OptimConfig(lr=3e-4, warmup_steps=500))
 

@@ -1,0 +1,206 @@
+"""``sugar-bc pretrain-eval``: a pre-trained checkpoint on the held-out corpora (objects and colours never trained
+on, seeds never used in training).
+
+- **recognition** (``heldout-single``): the [txt] output of each object's full encoding, nearest among the
+  teacher's embeddings of ``a {category}`` for every catalogue category; top-1 / top-5 for the held-out categories
+  and for seen categories in held-out colours, with the chance levels (1 / categories, 5 / categories);
+- **grounding** (``heldout-multi``): one referring expression per scene; IoU of the predicted mask, Acc@0.25,
+  Acc@0.5;
+- **instances** (``heldout-multi``): mean IoU of the matched object instances and AP@0.5;
+- **grasps** (``heldout-single``, simulator): per object, the ``grasps_per_object`` points with the highest grasp
+  logits give grasp poses, each tried in a simulated close-and-lift (``sugar_envs.scenes.grasp_check``); the
+  same number of grasps drawn at random from the object's antipodal library is the baseline. Both open the
+  gripper fully (the model predicts no width).
+
+Metric definitions: ``sugar_policy.pretrain.metrics``. The JSON has the top-level keys ``recognition``,
+``grounding``, ``instances`` and ``grasps`` (metric name -> value, fractions in [0, 1]) and ``meta``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from sugar_envs.files import write_json_atomic
+from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
+from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainDataset, sub_corpus
+from sugar_policy.pretrain.losses import rotation_from_6d
+from sugar_policy.pretrain.metrics import (
+    VALIDATION_SEED,
+    MetricTotals,
+    average_precision,
+    batches,
+    catalogue_categories,
+    heldout_categories,
+    object_and_plane_masks,
+    prompt_of,
+    recognition,
+    scene_tasks,
+)
+from sugar_policy.pretrain.text_bank import TextBank
+
+
+@dataclass(frozen=True)
+class PretrainEvalConfig:
+    """Evaluate a pre-trained checkpoint on held-out scenes."""
+
+    checkpoint: str
+    """Pre-training run, checkpoint directory or shipped name (``sugar-cpu``)."""
+    data: str
+    """Corpus folder with ``heldout-single`` and ``heldout-multi`` (``scripts/make_corpus.sh``)."""
+    out: str
+    """JSON file to write."""
+    samples: int = 500
+    """Samples of each held-out corpus scored (at most as many as there are)."""
+    grasp_objects: int = 50
+    """Objects of ``heldout-single`` whose grasps are tried in the simulator (0: skip the grasp test)."""
+    grasps_per_object: int = 4
+    """Predicted (and random library) grasps tried per object."""
+    batch_size: int = 16
+    """Clouds per forward pass."""
+    device: str = "auto"
+    """``auto``, ``cpu`` or ``cuda``."""
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "grasp_objects", "grasps_per_object", "batch_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "grasp_objects" else 1):
+                raise ValueError(f"{name} must be an int >= {0 if name == 'grasp_objects' else 1}, got {value!r}")
+        if not self.out.endswith(".json"):
+            raise ValueError(f"out must be a .json file, got {self.out!r}")
+
+
+def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
+    from sugar_policy.bc.collect import git_commit
+    from sugar_policy.pretrain.run import load_pretrained_model
+    from sugar_policy.trainer import resolve_device
+
+    device = resolve_device(config.device)
+    model = load_pretrained_model(config.checkpoint, str(device))
+    single = CorpusArrays(sub_corpus(config.data, "heldout-single"))
+    multi = CorpusArrays(sub_corpus(config.data, "heldout-multi"))
+    categories = catalogue_categories(single.root)
+    prompts = [prompt_of(c) for c in categories]
+    sentences, expressions = multi.strings()
+    bank = TextBank.build(sentences | single.strings()[0] | set(prompts), expressions, model.text_config)
+    mc = model.config
+    grouping = GroupingSpec(mc.num_points, mc.num_groups, mc.group_size)
+    dataset = PretrainDataset({"single": single, "multi": multi}, bank, grouping, SamplePrepConfig(),
+                              VALIDATION_SEED, deterministic=True)
+    totals = MetricTotals()
+    unseen = heldout_categories(single.root)
+    prompt_features = torch.stack([bank.sentence(p) for p in prompts]).to(device)
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(VALIDATION_SEED)
+        for chunk, batch in tqdm(list(batches(dataset, "single", config.samples, config.batch_size)),
+                                 desc="recognition", unit="batch"):
+            cats = [single.meta[k]["objects"][0]["category"] for k in chunk]
+            labels = torch.tensor([categories.index(c) for c in cats], device=device)
+            for group, keep in (("unseen_category", [c in unseen for c in cats]),
+                                ("unseen_colour", [c not in unseen for c in cats])):
+                chosen = [i for i, k in enumerate(keep) if k]
+                if chosen:
+                    recognition(model, subset(batch, chosen).to(device), prompt_features, labels[chosen], totals,
+                                prefix=group)
+        for chunk, batch in tqdm(list(batches(dataset, "multi", config.samples, config.batch_size)),
+                                 desc="grounding + instances", unit="batch"):
+            scene_tasks(model, batch.to(device), *object_and_plane_masks(dataset, chunk), totals)
+    report = {
+        "recognition": {
+            **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},
+            "chance_top1": 1 / len(categories), "chance_top5": min(1.0, 5 / len(categories)),
+            "unseen_category_samples": len(totals.values.get("unseen_category_top1", [])),
+            "unseen_colour_samples": len(totals.values.get("unseen_colour_top1", [])),
+        },
+        "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
+                      "miou": totals.mean("grounding_iou"),
+                      "expressions": len(totals.values.get("grounding_iou", []))},
+        "instances": {"miou": totals.mean("instances_iou"),
+                      "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),
+                      "instances": totals.ap_positives},
+        "grasps": grasp_lift_rates(model, single, grouping, config, device) if config.grasp_objects else {},
+        "meta": {"checkpoint": str(model.source), "step": model.step, "data": str(config.data),
+                 "categories": len(categories), "heldout_categories": sorted(unseen), "commit": git_commit()},
+    }
+    write_json_atomic(Path(config.out), report)
+    return report
+
+
+def subset(batch, rows: list[int]):
+    from dataclasses import replace
+
+    index = torch.tensor(rows)
+    return replace(batch, points=batch.points[index], centre_idx=batch.centre_idx[index],
+                   group_idx=batch.group_idx[index], teacher=None if batch.teacher is None else batch.teacher[index])
+
+
+def predicted_grasps(model, sample: dict, grouping: GroupingSpec, count: int, device) -> np.ndarray:
+    """(count, 4, 4) world-frame TCP poses at the points of highest grasp logit of one object's cloud."""
+    from sugar_policy.model.grouping import group_cloud
+
+    prepared = prepare_sample(sample, SamplePrepConfig(keep_plane=1.0, rotate=False), np.random.default_rng(0))
+    centre_idx, group_idx = group_cloud(prepared.points[:, :3].astype(np.float64), grouping.num_groups,
+                                        grouping.group_size)
+    points = torch.as_tensor(prepared.points)[None].to(device)
+    encoding = model.encode(points, torch.as_tensor(centre_idx)[None].to(device),
+                            torch.as_tensor(group_idx)[None].to(device))
+    grasps = model.grasps(model.point_features(points, encoding))
+    best = grasps.logit[0].topk(count).indices
+    rotation = rotation_from_6d(grasps.rot6d[0, best]).cpu().numpy()
+    position = (points[0, best, :3] + grasps.offset[0, best]).cpu().numpy() * prepared.radius + prepared.centre
+    poses = np.tile(np.eye(4), (count, 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rotation, position
+    return poses
+
+
+def object_pose(vector: list[float]) -> np.ndarray:
+    from transforms3d.quaternions import quat2mat
+
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = quat2mat(vector[3:]), vector[:3]
+    return pose
+
+
+def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config: PretrainEvalConfig,
+                     device) -> dict:
+    """Lift rates of the predicted grasps and of random antipodal library grasps on held-out single objects."""
+    from sugar_envs.scenes.catalogue import load_catalogue
+    from sugar_envs.scenes.generate import library_seed, object_mesh
+    from sugar_envs.scenes.grasp_check import lift_trial
+    from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, grasp_library
+
+    catalogue = load_catalogue(single.info["options"]["catalogue"]).by_key()
+    library_size = int(single.info["options"]["grasp_library_size"])
+    rng = np.random.default_rng(VALIDATION_SEED)
+    predicted, random_lifts, objects = [], [], 0
+    count = config.grasps_per_object
+    for i in tqdm(range(min(config.grasp_objects, len(single))), desc="grasp lift tests", unit="object"):
+        sample = single.sample(i)
+        described = sample["objects"][0]
+        obj = catalogue[described["key"]]
+        to_object = np.linalg.inv(object_pose(described["pose"]))
+        with torch.no_grad():
+            world = predicted_grasps(model, sample, grouping, count, device)
+        library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key))
+        picks = rng.choice(len(library), size=min(count, len(library)), replace=False) if len(library) else []
+        for pose in world:
+            predicted.append(lift_trial(obj, to_object @ pose, PANDA_MAX_OPENING).lifted)
+        for j in picks:
+            random_lifts.append(lift_trial(obj, library.poses[j].astype(np.float64), PANDA_MAX_OPENING).lifted)
+        objects += 1
+    return {"predicted_lift_rate": float(np.mean(predicted)) if predicted else float("nan"),
+            "random_lift_rate": float(np.mean(random_lifts)) if random_lifts else float("nan"),
+            "objects": objects, "predicted_trials": len(predicted), "random_trials": len(random_lifts)}
+
+
+def format_report(report: dict) -> str:
+    lines = [f"{'task':<12} {'metric':<24} {'value':>8}"]
+    for task in ("recognition", "grounding", "instances", "grasps"):
+        for name, value in report[task].items():
+            text = f"{value:8.3f}" if isinstance(value, float) else f"{value:>8}"
+            lines.append(f"{task:<12} {name:<24} {text}")
+    return "\n".join(lines)

@@ -1,0 +1,149 @@
+"""``sugar-bc pretrain`` end to end on a tiny synthetic corpus: checkpoints, per-task metrics and validation, a
+resumed run equal to an uninterrupted one, strict config reload, loading into the policy by name and shape, and
+``pretrain-eval``'s report."""
+
+import csv
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from sugar_envs.options import EnvOptions
+from sugar_policy.bc.train import TrainConfig, with_init_lr
+from sugar_policy.cli import main
+from sugar_policy.model.config import PRESETS, TextConfig
+from sugar_policy.model.policy import SugarPolicy
+from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
+from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained
+from sugar_policy.pretrain.metrics import average_precision, mask_iou
+from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
+from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
+from tests.unit.pretrain_corpus import scene, write_pretrain_corpus, write_sub_corpus
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    root = write_pretrain_corpus(tmp_path_factory.mktemp("corpus"), single=6, multi=6, val=2)
+    import numpy as np
+
+    rng = np.random.default_rng(5)
+    write_sub_corpus(root / "heldout-single", [scene(rng, i, 1, plane=False) for i in range(3)])
+    write_sub_corpus(root / "heldout-multi", [scene(rng, i, 3) for i in range(3)])
+    return root
+
+
+def config_for(corpus, out, steps=6):
+    trainer = TrainerConfig(steps=steps, batch_size=2, save_every=3, log_every=1, seed=0, device="cpu",
+                            optim=OptimConfig(lr=1e-3, warmup_steps=1))
+    return PretrainConfig(data=str(corpus), out=str(out), stage1_share=0.34, val_samples=2, trainer=trainer)
+
+
+@pytest.fixture(scope="module")
+def run(corpus, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "straight"
+    pretrain(config_for(corpus, out))
+    return out
+
+
+def test_a_run_writes_checkpoints_metrics_and_validation(run):
+    layout = RunLayout(run)
+    assert [p.name for p in layout.intact_checkpoints()] == ["step_0000003", "step_0000006"]
+    marker = json.loads((layout.latest() / "pretrained.json").read_text())
+    assert marker["format"] == "sugar-pretrain" and marker["step"] == 6
+    with open(layout.metrics) as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert rows[0]["ins"] == "" and float(rows[0]["mpm"]) > 0  # stage 1: single objects only
+    assert any(r["ins"] for r in rows[2:]) and any(r["gps"] for r in rows[2:])
+    with open(run / "validation.csv") as handle:
+        val = list(csv.DictReader(handle))
+    assert [int(r["step"]) for r in val] == [3, 6]
+    for name in ("recognition_top1", "grounding_acc_50", "instances_iou", "single_mpm_xyz", "grasp_precision_at_10"):
+        assert 0 <= float(val[-1][name]) <= 1 or name.endswith("xyz")
+    saved = json.loads(layout.config.read_text())
+    assert PretrainConfig.from_dict(saved["pretrain"]).trainer.steps == 6
+    with pytest.raises(ValueError, match="unknown"):
+        PretrainConfig.from_dict({**saved["pretrain"], "colour": 1})
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(corpus, run, tmp_path, monkeypatch):
+    out = tmp_path / "interrupted"
+    original = Trainer._save
+
+    def save_then_die(self, model, optimizer, scheduler, step, save_model):
+        original(self, model, optimizer, scheduler, step, save_model)
+        if step == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(config_for(corpus, out))
+    monkeypatch.setattr(Trainer, "_save", original)
+    with pytest.raises(FileExistsError, match="--resume"):
+        pretrain(config_for(corpus, out))
+    pretrain(config_for(corpus, out), resume=True)
+    straight = load_file(str(RunLayout(run).latest() / "model.safetensors"))
+    resumed = load_file(str(RunLayout(out).latest() / "model.safetensors"))
+    assert straight.keys() == resumed.keys()
+    for name in straight:
+        torch.testing.assert_close(resumed[name], straight[name], rtol=0, atol=0, msg=name)
+    with open(RunLayout(out).metrics) as handle:
+        assert [int(r["step"]) for r in csv.DictReader(handle)] == [1, 2, 3, 4, 5, 6]  # no duplicate rows
+    with pytest.raises(ValueError, match="stage1_share"):
+        pretrain(replace(config_for(corpus, out), stage1_share=0.5), resume=True)
+
+
+def test_the_policy_loads_the_encoder_decoder_and_text_projection(run):
+    model = load_pretrained_model(run)
+    policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(), ("SugarReachTarget-v0",))
+    report = load_matching_parameters(policy, run)
+    loaded = set(report["loaded"])
+    assert {"text_proj.weight", "text_pos", "encoder.blocks.0.attn.q.weight", "encoder.tokenizer.stage1.0.weight"} <= loaded
+    assert any(k.startswith("decoder.cross_blocks") for k in loaded)
+    assert "act_token" in report["not_in_checkpoint"] and "queries" in report["not_in_model"]
+    assert not report["shape_mismatch"]
+    own = policy.state_dict()
+    for name, tensor in model.state_dict().items():
+        if name in loaded:
+            assert torch.equal(own[name], tensor), name
+
+
+def test_a_pretrained_start_trains_at_a_lower_rate():
+    config = TrainConfig(tasks=("SugarReachTarget-v0",), out="x", init="sugar-cpu",
+                         trainer=TrainerConfig(optim=OptimConfig(lr=1e-4)))
+    assert with_init_lr(config).trainer.optim.lr == pytest.approx(0.4e-4)
+    with pytest.raises(ValueError, match="init_lr_scale"):
+        replace(config, init_lr_scale=0.0)
+
+
+def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
+    out = tmp_path / "eval.json"
+    report = evaluate_pretrained(PretrainEvalConfig(checkpoint=str(run), data=str(corpus), out=str(out),
+                                                    samples=3, grasp_objects=0, device="cpu"))
+    saved = json.loads(out.read_text())
+    assert {"recognition", "grounding", "instances", "grasps"} <= set(saved) and saved == json.loads(
+        json.dumps(report))
+    assert set(saved["grounding"]) >= {"acc_25", "acc_50", "miou"}
+    for value in (*saved["grounding"].values(), saved["instances"]["miou"]):
+        assert 0 <= value <= 3
+    assert saved["recognition"]["chance_top1"] == pytest.approx(1 / saved["meta"]["categories"])
+    assert saved["instances"]["instances"] == 9  # three scenes of three objects
+
+
+def test_cli_refuses_bad_options(corpus, tmp_path, capsys):
+    assert main(["pretrain", "--data", str(corpus), "--out", str(tmp_path / "r"), "--stage1-share", "2"]) == 2
+    assert "stage1_share" in capsys.readouterr().err
+    assert main(["pretrain", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r2")]) == 2
+    assert "no sub-corpus" in capsys.readouterr().err
+    assert not (tmp_path / "r2").exists()
+
+
+def test_average_precision_and_iou_by_hand():
+    # ranked hits T, F, T of 2 positives: precision 1 at recall 0.5, 2/3 at recall 1
+    assert average_precision([0.9, 0.8, 0.7], [True, False, True], 2) == pytest.approx(0.5 * 1 + 0.5 * 2 / 3)
+    assert average_precision([0.9], [True], 4) == pytest.approx(0.25)
+    a = torch.tensor([[1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+    b = torch.tensor([[1, 0, 1, 0]], dtype=torch.bool)
+    assert mask_iou(a, b).tolist() == [[pytest.approx(1 / 3)], [0.0]]
