@@ -239,6 +239,11 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
         with torch.no_grad():
             return validator(model)
 
-    return trainer.fit(build, PretrainBatch.collate, PretrainObjective(config.loss), save, resume=resume,
+    last = trainer.fit(build, PretrainBatch.collate, PretrainObjective(config.loss), save, resume=resume,
                        no_decay_names=NO_DECAY, on_checkpoint=validate if validator else None,
                        find_unused_parameters=True)
+    if rank == 0:
+        from sugar_policy.pretrain.curves import plot_curves
+
+        tqdm.write(f"curves in {plot_curves(layout.root)}")
+    return last

@@ -50,6 +50,7 @@ def run(corpus, tmp_path_factory):
 def test_a_run_writes_checkpoints_metrics_and_validation(run):
     layout = RunLayout(run)
     assert [p.name for p in layout.intact_checkpoints()] == ["step_0000003", "step_0000006"]
+    assert (run / "curves.png").stat().st_size > 1000
     marker = json.loads((layout.latest() / "pretrained.json").read_text())
     assert marker["format"] == "sugar-pretrain" and marker["step"] == 6
     with open(layout.metrics) as handle:
@@ -100,7 +101,8 @@ def test_the_policy_loads_the_encoder_decoder_and_text_projection(run):
     policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(), ("SugarReachTarget-v0",))
     report = load_matching_parameters(policy, run)
     loaded = set(report["loaded"])
-    assert {"text_proj.weight", "text_pos", "encoder.blocks.0.attn.q.weight", "encoder.tokenizer.stage1.0.weight"} <= loaded
+    assert {"text_proj.weight", "text_pos", "encoder.blocks.0.attn.q.weight",
+            "encoder.tokenizer.stage1.0.weight"} <= loaded
     assert any(k.startswith("decoder.cross_blocks") for k in loaded)
     assert "act_token" in report["not_in_checkpoint"] and "queries" in report["not_in_model"]
     assert not report["shape_mismatch"]
