@@ -226,7 +226,10 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
         if not resume and layout.root.exists():
             layout.clear_unfinished()
         layout.root.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(layout.config, {"pretrain": config.to_dict(), "model": model_config.to_dict()})
+        from sugar_policy.bc.collect import git_commit
+
+        write_json_atomic(layout.config, {"pretrain": config.to_dict(), "model": model_config.to_dict(),
+                                          "commit": git_commit()})
     trainer = Trainer(config.trainer, layout, rank, world)
 
     def build() -> tuple[PretrainData, SugarPretrainModel]:

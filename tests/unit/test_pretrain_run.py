@@ -149,3 +149,20 @@ def test_average_precision_and_iou_by_hand():
     a = torch.tensor([[1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
     b = torch.tensor([[1, 0, 1, 0]], dtype=torch.bool)
     assert mask_iou(a, b).tolist() == [[pytest.approx(1 / 3)], [0.0]]
+
+
+def test_torchrun_two_gloo_ranks_pretrain_identically(corpus, tmp_path):
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29541",
+               "-m", "sugar_policy.cli", "pretrain", "--data", str(corpus), "--out", str(tmp_path / "ddp"),
+               "--steps", "5", "--batch-size", "1", "--stage1-share", "0.2", "--save-every", "5", "--val-samples",
+               "1", "--threads", "1", "--device", "cpu"]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    checksums = json.loads((tmp_path / "ddp" / "ddp_sync.json").read_text())["checksums"]
+    assert len(checksums) == 2 and checksums[0] == checksums[1]
+    with open(tmp_path / "ddp" / "metrics.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert rows[-1]["step"] == "5" and any(r["gps"] for r in rows) and any(r["reg"] for r in rows)
