@@ -106,6 +106,7 @@ class KeystepEnv(gymnasium.Env):
         self._keystep = 0
         self._gripper_open = True
         self._episode_over: str | None = "the env has not been reset"
+        self._physics_stepped = False  # since the scene was built
         self._images: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ gymnasium API
@@ -119,7 +120,11 @@ class KeystepEnv(gymnasium.Env):
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; known: ['variation']")
         self._episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
-        self.task.reset(seed=self._episode_seed, options={"variation": int(variation)})
+        # PhysX keeps state that set_pose / set_velocity do not reset (an episode after another one drifts by
+        # 1e-5-1e-4 m from the grasp on, with identical inputs): once the simulation has stepped, the episode
+        # starts in a rebuilt scene (~0.2-0.3 s), so it depends only on its seed
+        rebuild, self._physics_stepped = self._physics_stepped, False
+        self.task.reset(seed=self._episode_seed, options={"variation": int(variation), "reconfigure": rebuild})
         self._keystep = 0
         self._gripper_open = True
         self._episode_over = None
@@ -200,6 +205,7 @@ class KeystepEnv(gymnasium.Env):
                 "vector envs with gymnasium.make_vec(..., vector_kwargs={'context': 'spawn'}), or before any env of "
                 "this process has been reset")
         _process.started()
+        self._physics_stepped = False
         options, config = self.options, self.config
         self._task = self.spec_task.env_cls(
             obs_mode="none", reward_mode="none", control_mode="pd_joint_pos",
@@ -243,6 +249,7 @@ class KeystepEnv(gymnasium.Env):
         return GRIPPER_OPEN_COMMAND if self._gripper_open else GRIPPER_CLOSED_COMMAND
 
     def _control(self, arm_qpos: np.ndarray) -> None:
+        self._physics_stepped = True
         action = np.concatenate([arm_qpos[:7], [self._gripper_command()]]).astype(np.float32)
         self.task._step_action(torch.from_numpy(action)[None])
 

@@ -1,0 +1,59 @@
+"""An episode depends only on its seed: for every task, episode B in a fresh env, B after another episode in the
+same env, and B once more are identical at every keystep (observations, infos, rewards, termination) with the
+expert's actions. (Before the env rebuilt its scene once the simulation had stepped, B after A drifted from the
+grasp on: SugarPickLift-v0 by 8e-5 m in the gripper pose at keystep 2, with other instance ids.)"""
+
+import gymnasium
+import numpy as np
+import pytest
+
+pytest.importorskip("sapien")
+
+import sugar_envs  # noqa: E402
+
+pytestmark = pytest.mark.sim
+EPISODE_A, EPISODE_B = 3, 11
+
+
+def record(env, seed: int) -> list:
+    """Every keystep's (observation, reward, terminated, truncated, info) of the expert's episode."""
+    obs, info = env.reset(seed=seed, options={"variation": 0})
+    steps = [(obs, 0.0, False, False, info)]
+    for action in env.unwrapped.expert_keysteps():
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps.append((obs, reward, terminated, truncated, info))
+        if terminated or truncated:
+            break
+    return steps
+
+
+def assert_identical(a: list, b: list, label: str) -> None:
+    assert len(a) == len(b), f"{label}: {len(a)} keysteps against {len(b)}"
+    for k, ((obs_a, *rest_a), (obs_b, *rest_b)) in enumerate(zip(a, b, strict=True)):
+        assert obs_a.keys() == obs_b.keys()
+        for key in obs_a:
+            if isinstance(obs_a[key], np.ndarray):
+                assert np.array_equal(obs_a[key], obs_b[key]), f"{label}: {key} differs at keystep {k}"
+            else:
+                assert obs_a[key] == obs_b[key], f"{label}: {key} differs at keystep {k}"
+        reward_a, term_a, trunc_a, info_a = rest_a
+        reward_b, term_b, trunc_b, info_b = rest_b
+        assert (reward_a, term_a, trunc_a) == (reward_b, term_b, trunc_b), f"{label}: keystep {k}"
+        timing_free = {key: value for key, value in info_a.items() if key != "timing"}
+        assert timing_free == {key: value for key, value in info_b.items() if key != "timing"}, \
+            f"{label}: info differs at keystep {k}"
+
+
+@pytest.mark.parametrize("task_id", sugar_envs.task_ids())
+def test_an_episode_depends_only_on_its_seed(task_id):
+    fresh = gymnasium.make(task_id)
+    alone = record(fresh, EPISODE_B)
+    fresh.close()
+    reused = gymnasium.make(task_id)
+    record(reused, EPISODE_A)
+    after_another = record(reused, EPISODE_B)
+    once_more = record(reused, EPISODE_B)
+    reused.close()
+    assert len(alone) >= 2, f"{task_id}: the expert took no keystep"
+    assert_identical(alone, after_another, f"{task_id}: seed {EPISODE_B} after seed {EPISODE_A}")
+    assert_identical(alone, once_more, f"{task_id}: seed {EPISODE_B} run twice")
