@@ -72,7 +72,8 @@ def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, v
             if i < record:
                 frames.append(env.render())
         results.append({"seed": episode_seed, "variation": variation, "success": bool(info["success"]),
-                        "keysteps": int(obs["keystep"][0])})
+                        "keysteps": int(obs["keystep"][0]),
+                        "final_gripper_pose": [float(v) for v in obs["gripper_pose"]]})
         if i < record and out is not None:
             _save_strip(frames, out / f"{task_id}_seed{episode_seed}.png",
                         f"{task_id} seed {episode_seed}: {info['instruction']} -> "

@@ -1,0 +1,46 @@
+"""Episodes depend only on their seed, through the tools: demos collected by one worker, by two, and by a resumed
+collection hold identical arrays; per-episode evaluation results do not change when the episode range is split
+or reordered."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sapien")
+
+from sugar_envs.options import EnvOptions  # noqa: E402
+from sugar_policy.bc.collect import CollectConfig, collect  # noqa: E402
+from sugar_policy.bc.demo_format import DemoFile, demo_path  # noqa: E402
+from sugar_policy.bc.evaluate import evaluate_task  # noqa: E402
+from sugar_policy.model.config import PRESETS, TextConfig  # noqa: E402
+from sugar_policy.model.policy import SugarPolicy  # noqa: E402
+
+pytestmark = pytest.mark.sim
+TASK = "SugarPickLift-v0"
+FIELDS = ("xyz", "rgb", "instance_id", "gripper", "actions")
+
+
+def episodes(directory) -> dict:
+    with DemoFile(demo_path(directory, TASK)) as demo:
+        return {seed: demo.episode(seed) for seed in demo.seeds}
+
+
+def test_one_worker_two_workers_and_a_resumed_collection_agree(tmp_path):
+    collect(CollectConfig(tasks=(TASK,), demos=4, out=str(tmp_path / "one"), workers=1))
+    collect(CollectConfig(tasks=(TASK,), demos=4, out=str(tmp_path / "two"), workers=2))
+    collect(CollectConfig(tasks=(TASK,), demos=2, out=str(tmp_path / "resumed"), workers=1))
+    collect(CollectConfig(tasks=(TASK,), demos=4, out=str(tmp_path / "resumed"), workers=1))
+    one, two, resumed = (episodes(tmp_path / name) for name in ("one", "two", "resumed"))
+    assert one.keys() == two.keys() == resumed.keys() and len(one) == 4
+    for seed, episode in one.items():
+        for other, label in ((two[seed], "two workers"), (resumed[seed], "resumed")):
+            for name in FIELDS:
+                assert np.array_equal(getattr(episode, name), getattr(other, name)), f"seed {seed}: {name}, {label}"
+
+
+def test_evaluation_results_do_not_depend_on_episode_order():
+    task = "SugarReachTarget-v0"
+    policy = SugarPolicy(PRESETS["cpu"], TextConfig(), EnvOptions(), (task,)).eval()
+    whole = evaluate_task(policy, task, 3, 200, [0])["results"]
+    last = evaluate_task(policy, task, 1, 202, [0])["results"]
+    first = evaluate_task(policy, task, 2, 200, [0])["results"]
+    assert first + last == whole
