@@ -234,12 +234,13 @@ def _policy_tasks_out(config: EvalConfig | HeldoutConfig, folder: str):
 def run_eval(config: EvalConfig) -> int:
     import sugar_envs
     from sugar_policy.bc.collect import git_commit, parse_variations
-    from sugar_policy.bc.evaluate import evaluate_task, format_table
+    from sugar_policy.bc.evaluate import evaluate_tasks, format_table
 
     policy, tasks, out = _policy_tasks_out(config, "eval")
-    reports = [evaluate_task(policy, task, config.episodes, config.seed,
-                             parse_variations(config.variations, sugar_envs.get_task(task).num_variations),
-                             record=config.record, out=out, commit=git_commit()) for task in tasks]
+    variations = {task: parse_variations(config.variations, sugar_envs.get_task(task).num_variations)
+                  for task in tasks}
+    reports = evaluate_tasks(policy, list(tasks), config.episodes, config.seed, variations, record=config.record,
+                             out=out, commit=git_commit(), workers=config.workers)
     print(format_table(reports))
     print(f"per-task JSON in {out}")
     return 0

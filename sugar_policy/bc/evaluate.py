@@ -37,10 +37,15 @@ class EvalConfig:
     """Directory of the per-task JSON (default: RUN/eval next to the checkpoint's run)."""
     device: str = "auto"
     """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
+    workers: int = 1
+    """Processes the episodes are spread over (results identical to 1, episode by episode: the policy runs on
+    one thread in every process)."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.record < 0:
             raise ValueError(f"episodes must be >= 1 and record >= 0, got {self.episodes}, {self.record}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be an int >= 1, got {self.workers!r}")
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
@@ -53,32 +58,29 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, variations: list[int],
-                  record: int = 0, out: Path | None = None, commit: str = "unknown") -> dict:
-    """Run ``episodes`` closed-loop episodes of ``task_id`` in the env options the policy was trained with."""
-    if episodes < 1 or record < 0:
-        raise ValueError(f"episodes must be >= 1 and record >= 0, got {episodes}, {record}")
-    env = policy.env_options.make(task_id, render_mode="rgb_array" if record else None)
-    results = []
-    for i in range(episodes):
-        episode_seed, variation = seed + i, variations[i % len(variations)]
-        obs, info = env.reset(seed=episode_seed, options={"variation": variation})
-        policy.reset(seed=episode_seed)
-        frames = [env.render()] if i < record else []
-        done = False
-        while not done:
-            obs, _, terminated, truncated, info = env.step(policy.select_action(obs))
-            done = terminated or truncated
-            if i < record:
-                frames.append(env.render())
-        results.append({"seed": episode_seed, "variation": variation, "success": bool(info["success"]),
-                        "keysteps": int(obs["keystep"][0]),
-                        "final_gripper_pose": [float(v) for v in obs["gripper_pose"]]})
-        if i < record and out is not None:
-            _save_strip(frames, out / f"{task_id}_seed{episode_seed}.png",
-                        f"{task_id} seed {episode_seed}: {info['instruction']} -> "
-                        f"{'success' if info['success'] else 'failure'}")
-    env.close()
+def run_episode(policy: SugarPolicy, env, task_id: str, episode_seed: int, variation: int, record: bool = False,
+                out: Path | None = None) -> dict:
+    """One closed-loop episode: its seed, variation, success, keysteps and final gripper pose."""
+    obs, info = env.reset(seed=episode_seed, options={"variation": variation})
+    policy.reset(seed=episode_seed)
+    frames = [env.render()] if record else []
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy.select_action(obs))
+        done = terminated or truncated
+        if record:
+            frames.append(env.render())
+    if record and out is not None:
+        _save_strip(frames, out / f"{task_id}_seed{episode_seed}.png",
+                    f"{task_id} seed {episode_seed}: {info['instruction']} -> "
+                    f"{'success' if info['success'] else 'failure'}")
+    return {"seed": episode_seed, "variation": variation, "success": bool(info["success"]),
+            "keysteps": int(obs["keystep"][0]), "final_gripper_pose": [float(v) for v in obs["gripper_pose"]]}
+
+
+def task_report(policy: SugarPolicy, task_id: str, variations: list[int], results: list[dict], commit: str,
+                out: Path | None) -> dict:
+    episodes = len(results)
     successes = sum(r["success"] for r in results)
     low, high = wilson_interval(successes, episodes)
     report = {"task": task_id, "success_rate": successes / episodes, "ci95": [low, high], "successes": successes,
@@ -87,6 +89,80 @@ def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, v
     if out is not None:
         write_json_atomic(out / f"{task_id}.json", report)
     return report
+
+
+def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, variations: list[int],
+                  record: int = 0, out: Path | None = None, commit: str = "unknown") -> dict:
+    """Run ``episodes`` closed-loop episodes of ``task_id`` in the env options the policy was trained with."""
+    if episodes < 1 or record < 0:
+        raise ValueError(f"episodes must be >= 1 and record >= 0, got {episodes}, {record}")
+    env = policy.env_options.make(task_id, render_mode="rgb_array" if record else None)
+    results = [run_episode(policy, env, task_id, seed + i, variations[i % len(variations)], i < record, out)
+               for i in range(episodes)]
+    env.close()
+    return task_report(policy, task_id, variations, results, commit, out)
+
+
+_worker: dict = {}
+
+
+def _init_worker(policy_dir: str, device: str) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # as the parent: the policy's arithmetic must not depend on --workers
+    _worker.update(policy=SugarPolicy.from_pretrained(policy_dir, device), envs={})
+
+
+def _episode_job(task_id: str, episode_seed: int, variation: int, record: bool, out: str | None) -> dict:
+    envs, policy = _worker["envs"], _worker["policy"]
+    key = (task_id, record)
+    if key not in envs:
+        envs[key] = policy.env_options.make(task_id, render_mode="rgb_array" if record else None)
+    return run_episode(policy, envs[key], task_id, episode_seed, variation, record, Path(out) if out else None)
+
+
+def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: int,
+                   variations: dict[str, list[int]], record: int = 0, out: Path | None = None,
+                   commit: str = "unknown", workers: int = 1) -> list[dict]:
+    """Every task's ``evaluate_task`` report, the episodes spread over ``workers`` processes (each loads the policy
+    from its saved directory and keeps one env per task). Episodes depend only on their seed, and the policy runs
+    on one thread in every process, so the results are those of ``workers=1``, episode by episode."""
+    import torch
+    from tqdm import tqdm
+
+    if episodes < 1 or record < 0 or workers < 1:
+        raise ValueError(f"episodes and workers must be >= 1 and record >= 0, got {episodes}, {workers}, {record}")
+    torch.set_num_threads(1)
+    jobs = [(task, seed + i, variations[task][i % len(variations[task])], i < record, str(out) if out else None)
+            for task in tasks for i in range(episodes)]
+    bar = tqdm(total=len(jobs), desc="eval", unit="episode")
+    results: dict[tuple[str, int], dict] = {}
+    if workers == 1:
+        _worker.update(policy=policy, envs={})
+        try:
+            for job in jobs:
+                results[job[:2]] = _episode_job(*job)
+                bar.update(1)
+        finally:
+            for env in _worker["envs"].values():
+                env.close()
+            _worker.clear()
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        if policy.source is None:
+            raise ValueError("evaluating with workers > 1 needs a saved policy (its directory is what workers load)")
+        context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
+                                 initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
+            futures = {pool.submit(_episode_job, *job): job[:2] for job in jobs}
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                bar.update(1)
+    bar.close()
+    return [task_report(policy, task, variations[task], [results[(task, seed + i)] for i in range(episodes)],
+                        commit, out) for task in tasks]
 
 
 def _save_strip(frames: list[np.ndarray], path: Path, title: str) -> None:

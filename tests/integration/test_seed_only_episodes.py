@@ -10,7 +10,7 @@ pytest.importorskip("sapien")
 from sugar_envs.options import EnvOptions  # noqa: E402
 from sugar_policy.bc.collect import CollectConfig, collect  # noqa: E402
 from sugar_policy.bc.demo_format import DemoFile, demo_path  # noqa: E402
-from sugar_policy.bc.evaluate import evaluate_task  # noqa: E402
+from sugar_policy.bc.evaluate import evaluate_task, evaluate_tasks  # noqa: E402
 from sugar_policy.model.config import PRESETS, TextConfig  # noqa: E402
 from sugar_policy.model.policy import SugarPolicy  # noqa: E402
 
@@ -44,3 +44,15 @@ def test_evaluation_results_do_not_depend_on_episode_order():
     last = evaluate_task(policy, task, 1, 202, [0])["results"]
     first = evaluate_task(policy, task, 2, 200, [0])["results"]
     assert first + last == whole
+
+
+def test_eval_with_two_workers_gives_the_results_of_one(tmp_path):
+    tasks = ["SugarReachTarget-v0", "SugarPushButton-v0"]
+    policy = SugarPolicy(PRESETS["cpu"], TextConfig(), EnvOptions(), tuple(tasks)).eval()
+    policy = SugarPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
+    variations = {task: [0] for task in tasks}
+    one = evaluate_tasks(policy, tasks, 3, 200, variations, workers=1)
+    two = evaluate_tasks(policy, tasks, 3, 200, variations, workers=2, out=tmp_path / "eval")
+    for a, b in zip(one, two, strict=True):
+        assert a["results"] == b["results"] and a["task"] == b["task"] and a["seeds"] == [200, 201, 202]
+    assert (tmp_path / "eval" / "SugarPushButton-v0.json").exists()
