@@ -15,59 +15,31 @@ unfinished training, re-evaluates when the episodes change and refuses a run tra
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
-import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from benchmarks.bc_runs import TRAIN_REPORT, ensure_demos, evaluate_run, train_run
 from sugar_envs.files import write_json_atomic
-from sugar_policy.bc.collect import CollectConfig, collect, git_commit
-from sugar_policy.bc.demo_format import DemoFile, demo_path
-from sugar_policy.bc.evaluate import evaluate_task
-from sugar_policy.bc.train import TrainConfig, load_run_config, train
-from sugar_policy.model.policy import SugarPolicy
-from sugar_policy.model.pretrained import RunLayout
+from sugar_policy.bc.train import TrainConfig
 from sugar_policy.trainer import OptimConfig, TrainerConfig
-
-TRAIN_REPORT = "train_report.json"
-
-
-def ensure_demos(args: argparse.Namespace, directory: Path, demo_seed: int) -> None:
-    if demo_path(directory, args.task).exists():
-        with DemoFile(demo_path(directory, args.task), task_id=args.task) as demo:
-            if len(demo.seeds) >= args.demos:
-                return  # no collection, so runs of one draw in parallel processes do not contend for its lock
-    collect(CollectConfig(tasks=(args.task,), demos=args.demos, out=str(directory), seed=demo_seed))
 
 
 def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
     draw = Path(args.out).resolve() / f"draw_{demo_seed}"  # one spelling of the paths saved in the run config
     root = draw / f"train_{train_seed}"
-    run_dir, report_file = root / "run", root / TRAIN_REPORT
-    config = TrainConfig(tasks=(args.task,), out=str(run_dir), demos=args.demos, preset=args.preset,
+    config = TrainConfig(tasks=(args.task,), out=str(root / "run"), demos=args.demos, preset=args.preset,
                          data=str(draw / "demos"), offset_penalty=args.offset_penalty,
                          trainer=TrainerConfig(steps=args.steps, seed=train_seed, minutes=args.minutes,
                                                optim=OptimConfig(lr=args.lr)))
-    saved = load_run_config(run_dir)[0] if RunLayout(run_dir).config.exists() else None
-    if saved is not None and replace(saved, out=config.out, data=config.data) != config:
-        raise SystemExit(f"{run_dir} was trained with another recipe; choose another --out")
-    if not report_file.exists():
-        ensure_demos(args, draw / "demos", demo_seed)
-        start = time.perf_counter()
-        step = SugarPolicy.from_pretrained(train(config, resume=saved is not None)).step
-        write_json_atomic(report_file, {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step})
-    eval_file = root / "eval" / f"{args.task}.json"
-    wanted_seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
-    result = json.loads(eval_file.read_text()) if eval_file.exists() else None
-    if result is None or result["seeds"] != wanted_seeds:
-        result = evaluate_task(SugarPolicy.from_pretrained(run_dir, "cpu"), args.task, args.episodes,
-                               args.eval_seed, [0], out=root / "eval", commit=git_commit())
-    return {"demo_seed": demo_seed, "train_seed": train_seed, **json.loads(report_file.read_text()),
-            "success_rate": result["success_rate"], "ci95": result["ci95"]}
+    if not (root / TRAIN_REPORT).exists():
+        ensure_demos((args.task,), args.demos, draw / "demos", demo_seed)
+    report = train_run(config)
+    result = evaluate_run(root / "run", [args.task], args.episodes, args.eval_seed)[args.task]
+    return {"demo_seed": demo_seed, "train_seed": train_seed, **report, "success_rate": result["success_rate"],
+            "ci95": result["ci95"]}
 
 
 def main() -> None:

@@ -1,0 +1,262 @@
+"""The leaderboard: one multi-task policy over every registered task per arm and training seed, from the same demos
+with the same recipe, evaluated on the same episodes; pre-trained against scratch.
+
+    python benchmarks/leaderboard.py                       # scratch and sugar-cpu, 10 demos, 3 seeds, 50 episodes
+    python benchmarks/leaderboard.py --quick               # two tasks, one seed, 10 episodes
+    python benchmarks/leaderboard.py --init runs/my-pretrain --init other=runs/other   # more arms
+
+Arms: ``scratch`` (no init) and ``pretrained`` (``--pretrained``, the shipped ``sugar-cpu``) by default; each
+``--init [NAME=]RUN_OR_NAME`` adds one. Every arm trains with ``--recipe`` (``multitask-cpu``) on ``--demos``
+demos per task (variation 0, from seed ``--demo-seed``), for each of ``--seeds``; an arm with an init trains at
+the recipe's ``init_lr_scale`` times its learning rate, as SUGAR does, and the run config records it. Each
+trained policy is evaluated on ``--episodes`` scenes per task from seed ``--eval-seed`` with the task's keystep
+limit and the env's retries.
+
+Under ``--out`` (``outputs/leaderboard``): ``demos/``, ``runs/<arm>/seed_<s>/`` (run, eval, train report),
+``results.json`` (every run and task: successes, episodes, Wilson 95% interval, checkpoint, commit, recipe),
+``leaderboard.md`` (tasks as columns, arms as rows, mean +- std over seeds, and each arm minus scratch with a 95%
+interval from a paired bootstrap over seeds and episodes) and ``leaderboard.png``. A re-run skips finished runs,
+resumes an unfinished training, refuses a run made with another recipe, and writes its files atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from benchmarks.bc_runs import ensure_demos, evaluate_run, train_run
+from sugar_envs.files import write_json_atomic
+from sugar_policy.bc.collect import git_commit
+from sugar_policy.bc.train import RECIPES, recipe_config
+
+QUICK_TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
+BOOTSTRAP_SAMPLES = 2000
+
+
+@dataclass(frozen=True)
+class LeaderboardConfig:
+    """Pre-trained against scratch on every registered task."""
+
+    out: str = "outputs/leaderboard"
+    """Folder of demos, runs and results."""
+    recipe: str = "multitask-cpu"
+    """Training recipe of every arm (``sugar-bc train --recipe``)."""
+    pretrained: str | None = "sugar-cpu"
+    """Init of the ``pretrained`` arm (None: no such arm)."""
+    init: tuple[str, ...] = ()
+    """More arms, each ``NAME=RUN_OR_NAME`` or ``RUN_OR_NAME`` (named after it)."""
+    tasks: tuple[str, ...] | None = None
+    """Tasks (default: every registered task; ``--quick``: two)."""
+    demos: int = 10
+    """Demos per task (variation 0)."""
+    demo_seed: int = 0
+    """Seed of the first demo."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds of every arm (``--quick``: the first)."""
+    episodes: int = 50
+    """Evaluation episodes per task (``--quick``: 10)."""
+    eval_seed: int = 200
+    """Seed of the first evaluation episode (the protocol's test scenes)."""
+    steps: int | None = None
+    """Training steps (None: the recipe's)."""
+    minutes: float | None = None
+    """Training time cap per run in minutes (None: the recipe's)."""
+    batch_size: int | None = None
+    """Batch size (None: the recipe's)."""
+    workers: int = 2
+    """Processes for collecting demos and evaluating."""
+    quick: bool = False
+    """Two tasks, one seed, 10 episodes."""
+
+    def __post_init__(self) -> None:
+        if self.recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
+        for name in ("demos", "episodes", "workers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
+        names = [name for name, _ in self.arms()]
+        if len(set(names)) != len(names):
+            raise ValueError(f"arm names must be distinct, got {names}")
+
+    def arms(self) -> list[tuple[str, str | None]]:
+        """(name, init) of every arm, scratch first."""
+        arms = [("scratch", None)]
+        if self.pretrained is not None:
+            arms.append(("pretrained", self.pretrained))
+        for entry in self.init:
+            name, _, source = entry.rpartition("=")
+            arms.append((name or Path(source).name, source))
+        return arms
+
+    def task_list(self) -> tuple[str, ...]:
+        import sugar_envs
+
+        if self.tasks:
+            unknown = [t for t in self.tasks if t not in sugar_envs.task_ids()]
+            if unknown:
+                raise ValueError(f"unknown tasks {unknown}; registered: {sugar_envs.task_ids()}")
+            return tuple(self.tasks)
+        return QUICK_TASKS if self.quick else tuple(sugar_envs.task_ids())
+
+    def seed_list(self) -> tuple[int, ...]:
+        return self.seeds[:1] if self.quick else self.seeds
+
+    def episode_count(self) -> int:
+        return min(self.episodes, 10) if self.quick else self.episodes
+
+
+def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | None, seed: int, run_dir: Path,
+               demos: Path):
+    overrides = {"tasks": tasks, "out": str(run_dir), "data": str(demos), "demos": config.demos, "init": init}
+    base = recipe_config(config.recipe, **overrides)
+    trainer = base.trainer
+    changes = {"seed": seed}
+    for name in ("steps", "minutes", "batch_size"):
+        if getattr(config, name) is not None:
+            changes[name] = getattr(config, name)
+    return replace(base, trainer=replace(trainer, **changes))
+
+
+def paired_bootstrap(successes: dict, arm: str, base: str, seeds: tuple[int, ...], tasks: tuple[str, ...],
+                     rng: np.random.Generator) -> dict[str, tuple[float, float, float]]:
+    """Per task and for the task mean: (difference of mean success, 2.5%, 97.5%) of ``arm`` - ``base`` in points,
+    resampling seeds (the same for both arms) and, within each, episodes (the same scenes for both arms).
+
+    ``successes[(arm, seed, task)]`` is the (episodes,) 0/1 array in episode order."""
+    seeds_array = np.asarray(seeds)
+    episodes = len(successes[(base, seeds[0], tasks[0])])
+    draws = {task: [] for task in tasks}
+    means = []
+    for _ in range(BOOTSTRAP_SAMPLES):
+        picked_seeds = rng.choice(seeds_array, size=len(seeds_array), replace=True)
+        per_task = []
+        for task in tasks:
+            differences = []
+            for seed in picked_seeds:
+                picked = rng.integers(0, episodes, size=episodes)
+                a = successes[(arm, int(seed), task)][picked].mean()
+                b = successes[(base, int(seed), task)][picked].mean()
+                differences.append(a - b)
+            per_task.append(100 * float(np.mean(differences)))
+            draws[task].append(per_task[-1])
+        means.append(float(np.mean(per_task)))
+    out = {}
+    for task in tasks:
+        point = 100 * float(np.mean([successes[(arm, s, task)].mean() - successes[(base, s, task)].mean()
+                                     for s in seeds]))
+        out[task] = (point, *np.percentile(draws[task], [2.5, 97.5]).tolist())
+    point = float(np.mean([out[t][0] for t in tasks]))
+    out["mean"] = (point, *np.percentile(means, [2.5, 97.5]).tolist())
+    return out
+
+
+def short(task: str) -> str:
+    return task.removeprefix("Sugar").removesuffix("-v0")
+
+
+def markdown(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...],
+             differences: dict[str, dict], config: LeaderboardConfig) -> str:
+    rate = {(r["arm"], r["seed"], r["task"]): 100 * r["successes"] / r["episodes"] for r in rows}
+    header = "| arm | mean | " + " | ".join(short(t) for t in tasks) + " |"
+    lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
+             f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
+             header, "|---|---|" + "---|" * len(tasks)]
+    for arm in arms:
+        per_task = [[rate[(arm, s, t)] for s in seeds] for t in tasks]
+        means = [float(np.mean([rate[(arm, s, t)] for t in tasks])) for s in seeds]
+        cells = [f"{np.mean(v):.1f} ± {np.std(v):.1f}" for v in per_task]
+        lines.append(f"| {arm} | {np.mean(means):.1f} ± {np.std(means):.1f} | " + " | ".join(cells) + " |")
+    for arm, diff in differences.items():
+        cells = [f"{diff[t][0]:+.1f} [{diff[t][1]:+.1f}, {diff[t][2]:+.1f}]" for t in tasks]
+        mean = diff["mean"]
+        lines.append(f"| {arm} − scratch (95% CI) | {mean[0]:+.1f} [{mean[1]:+.1f}, {mean[2]:+.1f}] | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rate = {(r["arm"], r["seed"], r["task"]): 100 * r["successes"] / r["episodes"] for r in rows}
+    figure, axis = plt.subplots(figsize=(max(6, 1.2 * len(tasks) + 2), 4))
+    width = 0.8 / len(arms)
+    x = np.arange(len(tasks) + 1)
+    for i, arm in enumerate(arms):
+        values = [[rate[(arm, s, t)] for s in seeds] for t in tasks]
+        values.append([float(np.mean([rate[(arm, s, t)] for t in tasks])) for s in seeds])
+        means = [np.mean(v) for v in values]
+        errors = [np.std(v) for v in values]
+        axis.bar(x + (i - (len(arms) - 1) / 2) * width, means, width, yerr=errors, capsize=2, label=arm)
+    axis.set_xticks(x, [short(t) for t in tasks] + ["mean"], rotation=30, ha="right", fontsize=8)
+    axis.set_ylabel("success (%), mean ± std over seeds")
+    axis.set_ylim(0, 105)
+    axis.legend(fontsize=8)
+    axis.grid(axis="y", alpha=0.3)
+    figure.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+    tmp.replace(path)
+
+
+def run_leaderboard(config: LeaderboardConfig) -> dict:
+    from sugar_policy.bc.evaluate import wilson_interval
+
+    out = Path(config.out).resolve()
+    tasks, seeds, episodes = config.task_list(), config.seed_list(), config.episode_count()
+    arms = config.arms()
+    start = time.perf_counter()
+    ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
+    timings = {"demos_minutes": (time.perf_counter() - start) / 60}
+    rows, successes = [], {}
+    for name, init in arms:
+        for seed in seeds:
+            root = out / "runs" / name / f"seed_{seed}"
+            train_config = run_config(config, tasks, init, seed, root / "run", out / "demos")
+            report = train_run(train_config)
+            start = time.perf_counter()
+            evaluations = evaluate_run(root / "run", list(tasks), episodes, config.eval_seed, config.workers)
+            timings[f"{name}/seed_{seed}"] = {**report, "eval_minutes": (time.perf_counter() - start) / 60}
+            saved = json.loads((root / "run" / "config.json").read_text())["train"]
+            for task in tasks:
+                result = evaluations[task]
+                successes[(name, seed, task)] = np.array([r["success"] for r in result["results"]], float)
+                rows.append({"arm": name, "seed": seed, "task": task, "successes": result["successes"],
+                             "episodes": result["episodes"], "ci95": list(wilson_interval(result["successes"],
+                                                                                          result["episodes"])),
+                             "checkpoint": result["checkpoint"], "commit": result["commit"], "recipe": saved})
+    rng = np.random.default_rng(0)
+    differences = {name: paired_bootstrap(successes, name, "scratch", seeds, tasks, rng) for name, _ in arms[1:]}
+    names = [name for name, _ in arms]
+    results = {"config": asdict(config), "tasks": list(tasks), "seeds": list(seeds), "episodes": episodes,
+               "commit": git_commit(), "runs": rows, "timings": timings,
+               "differences": {arm: {t: list(v) for t, v in d.items()} for arm, d in differences.items()}}
+    write_json_atomic(out / "results.json", results)
+    text = markdown(rows, names, seeds, tasks, differences, config)
+    tmp = out / ".leaderboard.md.tmp"
+    tmp.write_text(text)
+    tmp.replace(out / "leaderboard.md")
+    plot(rows, names, seeds, tasks, out / "leaderboard.png")
+    print(text)
+    print(f"wrote {out / 'results.json'}, {out / 'leaderboard.md'}, {out / 'leaderboard.png'}")
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    config = tyro.cli(LeaderboardConfig, args=argv, description=__doc__.split("\n\n")[0])
+    run_leaderboard(config)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""benchmarks/leaderboard.py on tiny settings: the whole pipeline (demos, one run per arm and seed, evaluation,
+results.json, leaderboard.md, leaderboard.png), a re-run that retrains nothing, and a refused change of recipe."""
+
+import json
+
+import pytest
+
+pytest.importorskip("sapien")
+
+from benchmarks.leaderboard import LeaderboardConfig, paired_bootstrap, run_leaderboard  # noqa: E402
+from sugar_policy.pretrain.run import PretrainConfig, pretrain  # noqa: E402
+from sugar_policy.trainer import OptimConfig, TrainerConfig  # noqa: E402
+from tests.unit.pretrain_corpus import write_pretrain_corpus  # noqa: E402
+
+pytestmark = pytest.mark.sim
+TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
+
+
+def test_the_pipeline_on_tiny_settings(tmp_path):
+    corpus = write_pretrain_corpus(tmp_path / "corpus", single=4, multi=4, val=2)
+    pretrain(PretrainConfig(data=str(corpus), out=str(tmp_path / "pre"), val_samples=0,
+                            trainer=TrainerConfig(steps=2, batch_size=2, save_every=2, device="cpu",
+                                                  optim=OptimConfig(warmup_steps=1))))
+    config = LeaderboardConfig(out=str(tmp_path / "board"), pretrained=str(tmp_path / "pre"), tasks=TASKS, demos=1,
+                               seeds=(0,), episodes=2, steps=2, workers=1)
+    results = run_leaderboard(config)
+    board = tmp_path / "board"
+    assert {(r["arm"], r["task"]) for r in results["runs"]} == {(a, t) for a in ("scratch", "pretrained")
+                                                                for t in TASKS}
+    for row in results["runs"]:
+        assert row["episodes"] == 2 and 0 <= row["ci95"][0] <= row["ci95"][1] <= 1 and row["recipe"]["recipe"]
+    pretrained = json.loads((board / "runs" / "pretrained" / "seed_0" / "run" / "config.json").read_text())["train"]
+    scratch = json.loads((board / "runs" / "scratch" / "seed_0" / "run" / "config.json").read_text())["train"]
+    assert pretrained["trainer"]["optim"]["lr"] == pytest.approx(0.4 * scratch["trainer"]["optim"]["lr"])
+    assert (board / "runs" / "pretrained" / "seed_0" / "run" / "init_report.json").exists()
+    table = (board / "leaderboard.md").read_text()
+    assert "pretrained − scratch" in table and "ReachTarget" in table
+    assert (board / "leaderboard.png").stat().st_size > 1000
+    assert json.loads((board / "results.json").read_text())["differences"]["pretrained"]["mean"]
+    report = (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text()
+    run_leaderboard(config)  # finished: nothing retrained
+    assert (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text() == report
+    with pytest.raises(SystemExit, match="another recipe"):
+        run_leaderboard(LeaderboardConfig(**{**config.__dict__, "steps": 3}))
+
+
+def test_paired_bootstrap_of_identical_arms_is_zero():
+    import numpy as np
+
+    successes = {(arm, s, t): np.array([1.0, 0.0, 1.0]) for arm in ("a", "b") for s in (0, 1) for t in ("x", "y")}
+    result = paired_bootstrap(successes, "a", "b", (0, 1), ("x", "y"), np.random.default_rng(0))
+    assert result["mean"] == (0.0, 0.0, 0.0) and result["x"] == (0.0, 0.0, 0.0)
+    successes[("a", 0, "x")] = np.array([1.0, 1.0, 1.0])
+    point, low, high = paired_bootstrap(successes, "a", "b", (0, 1), ("x", "y"), np.random.default_rng(0))["x"]
+    assert point == pytest.approx(100 / 6) and low <= point <= high
