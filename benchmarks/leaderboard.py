@@ -2,7 +2,7 @@
 with the same recipe, evaluated on the same episodes; pre-trained against scratch.
 
     python benchmarks/leaderboard.py                       # scratch and sugar-cpu, 10 demos, 3 seeds, 50 episodes
-    python benchmarks/leaderboard.py --quick               # two tasks, one seed, 10 episodes
+    python benchmarks/leaderboard.py --quick               # two tasks, one seed, 10 episodes, 7-minute runs
     python benchmarks/leaderboard.py --init runs/my-pretrain --init other=runs/other   # more arms
 
 Arms: ``scratch`` (no init) and ``pretrained`` (``--pretrained``, the shipped ``sugar-cpu``) by default; each
@@ -35,6 +35,8 @@ from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, recipe_config
 
 QUICK_TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
+QUICK_MINUTES = 7.0
+"""Training cap of each ``--quick`` run: two arms, demos and evaluation in about 20 minutes on 2 cores."""
 BOOTSTRAP_SAMPLES = 2000
 
 
@@ -71,7 +73,7 @@ class LeaderboardConfig:
     workers: int = 2
     """Processes for collecting demos and evaluating."""
     quick: bool = False
-    """Two tasks, one seed, 10 episodes."""
+    """Two tasks, one seed, 10 episodes, 7 minutes of training per run (each still overridable)."""
 
     def __post_init__(self) -> None:
         if self.recipe not in RECIPES:
@@ -119,6 +121,8 @@ def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | No
     base = recipe_config(config.recipe, **overrides)
     trainer = base.trainer
     changes = {"seed": seed}
+    if config.quick:
+        changes["minutes"] = QUICK_MINUTES
     for name in ("steps", "minutes", "batch_size"):
         if getattr(config, name) is not None:
             changes[name] = getattr(config, name)
