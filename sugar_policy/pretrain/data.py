@@ -119,8 +119,10 @@ class PretrainDataset(Dataset):
     rotation, the description and the expression) come from (seed, epoch, k), so an epoch is repeatable."""
 
     def __init__(self, corpora: dict[str, CorpusArrays], bank: TextBank, grouping: GroupingSpec,
-                 prep: SamplePrepConfig, seed: int, min_instance_points: int = 32, deterministic: bool = False):
+                 prep: SamplePrepConfig, seed: int, min_instance_points: int = 32, deterministic: bool = False,
+                 expressions_per_scene: int = 1):
         self.corpora, self.bank, self.grouping, self.prep = corpora, bank, grouping, prep
+        self.expressions_per_scene = expressions_per_scene
         self.seed, self.min_instance_points, self.deterministic = seed, min_instance_points, deterministic
         self.epoch = 0
         self.offsets, start = {}, 0
@@ -181,14 +183,15 @@ class PretrainDataset(Dataset):
                 else torch.zeros(0, self.bank.feature_dim)}
 
     def _expression(self, raw: dict, instance_id: np.ndarray, rng: np.random.Generator) -> dict:
-        """One referring expression whose target is in the cloud (none: grounding skips the sample)."""
+        """``expressions_per_scene`` distinct referring expressions whose targets are in the cloud (fewer where the
+        scene has fewer; grounding skips the empty slots)."""
         present = set(np.unique(instance_id).tolist())
         choices = [(text, target) for text, target in raw["expressions"] if target in present]
-        if not choices:
-            return {"expression": None, "expression_target": np.zeros(len(instance_id), bool)}
-        text, target = choices[int(rng.integers(len(choices)))]
-        return {"expression": text, "expression_tokens": self.bank.expression(text),
-                "expression_target": instance_id == target}
+        count = min(self.expressions_per_scene, len(choices))
+        picked = [choices[int(i)] for i in rng.choice(len(choices), size=count, replace=False)] if count else []
+        return {"expressions": [text for text, _ in picked],
+                "expression_tokens": [self.bank.expression(text) for text, _ in picked],
+                "expression_targets": [instance_id == target for _, target in picked]}
 
 
 class KindBatchSampler(Sampler[list[int]]):
@@ -276,13 +279,13 @@ class PretrainBatch:
     instance_features: list[torch.Tensor] | None = None
     """Per sample (K_b, F) their teacher features (zero for the plane)."""
     expression_tokens: torch.Tensor | None = None
-    """(B, L, Dt) token states of one expression per cloud (zeros where none)."""
+    """(B, E, L, Dt) token states of E expressions per cloud (zeros in empty slots)."""
     expression_padding: torch.Tensor | None = None
-    """(B, L) True = padding."""
+    """(B, E, L) True = padding."""
     expression_target: torch.Tensor | None = None
-    """(B, N) bool: the points of the referred object."""
+    """(B, E, N) bool: the points of each referred object."""
     expression_valid: torch.Tensor | None = None
-    """(B,) bool: the cloud has an expression."""
+    """(B, E) bool: the slot holds an expression."""
     grasp_valid: torch.Tensor | None = None
     """(B, N) bool: the point has a grasp."""
     grasp_pose: torch.Tensor | None = None
@@ -323,16 +326,21 @@ class PretrainBatch:
         if kind == "multi":
             batch.instance_masks = [torch.as_tensor(item["instance_masks"]) for item in items]
             batch.instance_features = [item["instance_features"] for item in items]
-            batch.expression_target = stack("expression_target", torch.bool)
-            batch.expression_valid = torch.tensor([item["expression"] is not None for item in items])
-            states = [item.get("expression_tokens") for item in items]
-            dim = next((s.shape[-1] for s in states if s is not None), 1)
-            length = max((len(s) for s in states if s is not None), default=1)
-            batch.expression_tokens = torch.zeros(len(items), length, dim)
-            batch.expression_padding = torch.ones(len(items), length, dtype=torch.bool)
-            for b, s in enumerate(states):
-                if s is not None:
-                    batch.expression_tokens[b, : len(s)], batch.expression_padding[b, : len(s)] = s, False
-                else:  # one unpadded (zero) token keeps the attention defined; the sample is masked out
-                    batch.expression_padding[b, 0] = False
+            slots = max(1, max(len(item["expressions"]) for item in items))
+            states = [state for item in items for state in item["expression_tokens"]]
+            dim = states[0].shape[-1] if states else 1
+            length = max((len(state) for state in states), default=1)
+            b, n = len(items), batch.points.shape[1]
+            batch.expression_tokens = torch.zeros(b, slots, length, dim)
+            batch.expression_padding = torch.ones(b, slots, length, dtype=torch.bool)
+            batch.expression_padding[:, :, 0] = False  # one unpadded (zero) token keeps an empty slot's attention
+            batch.expression_target = torch.zeros(b, slots, n, dtype=torch.bool)
+            batch.expression_valid = torch.zeros(b, slots, dtype=torch.bool)
+            for i, item in enumerate(items):
+                for e, (state, target) in enumerate(zip(item["expression_tokens"], item["expression_targets"],
+                                                        strict=True)):
+                    batch.expression_tokens[i, e, : len(state)] = state
+                    batch.expression_padding[i, e, : len(state)] = False
+                    batch.expression_target[i, e] = torch.as_tensor(target)
+                    batch.expression_valid[i, e] = True
         return batch

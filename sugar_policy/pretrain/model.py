@@ -201,16 +201,20 @@ class SugarPretrainModel(nn.Module):
 
     def ground(self, encoding: Encoding, point_features: torch.Tensor, text: torch.Tensor,
                text_padding: torch.Tensor) -> torch.Tensor:
-        """(B, N) mask logits of the expressions' targets from text tokens (B, L, Dt), padding (B, L) True = pad;
-        one expression per cloud (repeat a cloud's encoding for several)."""
-        b, length = text.shape[:2]
+        """(B, E, N) mask logits of the targets of E expressions per cloud from their text tokens (B, E, L, Dt),
+        padding (B, E, L) True = pad; the E decoder passes share the cloud's encoding."""
+        b, e, length = text.shape[:3]
         if length > self.config.max_text_tokens:
             raise ValueError(f"expression of {length} tokens exceeds max_text_tokens {self.config.max_text_tokens}")
-        tokens = torch.cat([self.ref_token.expand(b, -1, -1), self.text_proj(text)], dim=1)
-        pos = torch.cat([self.ref_pos.expand(b, -1, -1), self.text_pos[:, :length].expand(b, -1, -1)], dim=1)
-        padding = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=text.device), text_padding], dim=1)
-        ref = self.decoder(tokens, pos, encoding, padding)[:, 0]
-        return torch.einsum("bd,bnd->bn", self.ref_embed(ref), point_features)
+        text, text_padding = text.reshape(b * e, length, -1), text_padding.reshape(b * e, length)
+        tokens = torch.cat([self.ref_token.expand(b * e, -1, -1), self.text_proj(text)], dim=1)
+        pos = torch.cat([self.ref_pos.expand(b * e, -1, -1), self.text_pos[:, :length].expand(b * e, -1, -1)], dim=1)
+        padding = torch.cat([torch.zeros(b * e, 1, dtype=torch.bool, device=text.device), text_padding], dim=1)
+        repeated = Encoding(centres=encoding.centres.repeat_interleave(e, 0),
+                            layers=[layer.repeat_interleave(e, 0) for layer in encoding.layers],
+                            features=encoding.features.repeat_interleave(e, 0))
+        ref = self.decoder(tokens, pos, repeated, padding)[:, 0].reshape(b, e, -1)
+        return torch.einsum("bed,bnd->ben", self.ref_embed(ref), point_features)
 
     # ------------------------------------------------------------------ one batch
     def forward(self, batch, mask_ratio: float = 0.6,
@@ -219,7 +223,7 @@ class SugarPretrainModel(nn.Module):
         (``data.TASKS_OF``):
 
         - ``mpm`` (``MaskedPrediction``) and ``cml`` ((B, F_img) or None, (B, F_txt)) for single and multi;
-        - ``ins`` (``InstancePrediction``) and ``reg`` ((B, N) logits) for multi;
+        - ``ins`` (``InstancePrediction``) and ``reg`` ((B, E, N) logits) for multi;
         - ``gps`` (``GraspPrediction``) for grasp.
 
         The masked groups (``mask_ratio`` of them, drawn from torch's global generator) differ per sample."""

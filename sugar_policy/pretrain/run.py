@@ -73,6 +73,8 @@ class PretrainConfig:
     """Samples of each validation corpus scored at every checkpoint (0: no validation)."""
     min_instance_points: int = 32
     """Instances with fewer points are no segmentation targets (SUGAR: 32)."""
+    expressions_per_scene: int = 1
+    """Referring expressions grounded per multi-object scene and step (decoder passes on one shared encoding)."""
     prep: SamplePrepConfig = field(default_factory=SamplePrepConfig)
     """Plane kept or not, rotation about the vertical."""
     loss: PretrainLossConfig = field(default_factory=PretrainLossConfig)
@@ -97,6 +99,9 @@ class PretrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+        value = self.expressions_per_scene
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"expressions_per_scene must be an int >= 1, got {value!r}")
 
     @property
     def stage1_steps(self) -> int:
@@ -220,7 +225,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     del encoder
     grouping = GroupingSpec(model_config.num_points, model_config.num_groups, model_config.group_size)
     dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
-                           config.min_instance_points)
+                           config.min_instance_points, expressions_per_scene=config.expressions_per_scene)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
     if rank == 0:
         if not resume and layout.root.exists():

@@ -138,8 +138,14 @@ def test_collated_kinds_carry_their_targets(dataset):
     for masks, features in zip(multi.instance_masks, multi.instance_features, strict=True):
         assert masks.shape[1] == 4096 and len(masks) == len(features) >= 3  # three objects (and the plane if kept)
         assert not (masks.sum(0) > 1).any()  # an instance per point at most
-    assert multi.expression_valid.all() and multi.expression_target.any(1).all()
-    assert multi.expression_tokens.shape[:2] == multi.expression_padding.shape
+    assert multi.expression_valid.all() and multi.expression_target.any(-1).all()
+    assert multi.expression_tokens.shape[:3] == multi.expression_padding.shape
+    assert multi.expression_valid.shape == (2, 1)
+    several = PretrainDataset(dataset.corpora, dataset.bank, dataset.grouping, SamplePrepConfig(), seed=0,
+                              expressions_per_scene=3)
+    batch = PretrainBatch.collate([several[start], several[start + 1]])
+    assert batch.expression_valid.sum(1).tolist() == [2, 2]  # the synthetic scenes have two expressions each
+    assert batch.expression_tokens.shape[1] == 2 and batch.expression_target.shape == (2, 2, 4096)
     grasp = PretrainBatch.collate([dataset[dataset.offsets["grasp"][0]]])
     assert grasp.kind == "grasp" and grasp.grasp_pose.shape == (1, 4096, 4, 4) and grasp.grasp_valid.any()
     with pytest.raises(ValueError, match="one kind"):

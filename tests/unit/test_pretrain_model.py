@@ -37,8 +37,11 @@ def test_heads_give_their_shapes():
     instances = model.instances(encoding, features)
     assert instances.mask_logits.shape == (2, 4, 128) and instances.objectness_logits.shape == (2, 4)
     assert instances.features.shape == (2, 4, 10)
-    logits = model.ground(encoding, features, torch.randn(2, 5, 12), torch.zeros(2, 5, dtype=torch.bool))
-    assert logits.shape == (2, 128)
+    text = torch.randn(2, 3, 5, 12)
+    logits = model.ground(encoding, features, text, torch.zeros(2, 3, 5, dtype=torch.bool))
+    assert logits.shape == (2, 3, 128)
+    one = model.ground(encoding, features, text[:, 1:2], torch.zeros(2, 1, 5, dtype=torch.bool))
+    torch.testing.assert_close(one[:, 0], logits[:, 1])  # the expressions of a cloud do not see each other
     assert SugarPretrainModel(TINY, PretrainHeadsConfig(num_queries=4, text_teacher_dim=10)).cross_modal(
         visible)[0] is None
 
@@ -108,8 +111,8 @@ def task_losses(model, batch, mask):
                                      batch["instance_features"])
     ins = losses.instance_losses(instances.mask_logits, instances.objectness_logits, instances.features, gt_masks,
                                  batch["instance_features"], matches)
-    ground = losses.grounding_loss(model.ground(encoding, features, batch["text"], batch["text_padding"]),
-                                   batch["ref_target"])
+    ground = losses.grounding_loss(model.ground(encoding, features, batch["text"][:, None],
+                                                batch["text_padding"][:, None])[:, 0], batch["ref_target"])
     return {
         "mpm": losses.chamfer_with_colour(masked.pred, masked.target)[0],
         "cml": losses.cml_loss(text, batch["txt_teacher"]) + losses.cml_loss(image, batch["img_teacher"]),
