@@ -52,6 +52,7 @@ def main() -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_model(model.half(), str(tmp / WEIGHTS_FILE))
+    (tmp / WEIGHTS_FILE).chmod(0o644)  # readable by whoever installs the package
     marker = json.loads((model.source / PRETRAINED_FILE).read_text())
     write_json_atomic(tmp / PRETRAINED_FILE, marker)
     weights = tmp / WEIGHTS_FILE
