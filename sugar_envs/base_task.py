@@ -10,6 +10,8 @@ reset); its instructions come from its ``TaskSpec``, filled with the words of th
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import sapien
 import torch
@@ -51,6 +53,29 @@ class SugarTaskEnv(BaseEnv):
         self.shader_pack = shader_pack
         self.variation = 0
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    REBUILDS_PER_COLLECTION = 25
+    """On the CPU backend, ``_clear`` runs a full garbage collection once per this many scene rebuilds."""
+
+    def _clear(self):
+        """ManiSkill's ``_clear`` (drop the scene, agent and sensors) without its ``gc.collect()`` on every call:
+        in a process that holds torch, that collection costs ~170 ms, five times the rest of a reset, and the env
+        rebuilds the scene at every reset after an episode (``KeystepEnv.reset``). An old scene's reference cycles
+        hold ~1 MB, so a full collection every ``REBUILDS_PER_COLLECTION`` rebuilds bounds them; GPU backends
+        collect every time, as ManiSkill does, to release device memory."""
+        self._clears = getattr(self, "_clears", 0) + 1
+        self._close_viewer()
+        self.agent = None
+        self._sensors = dict()
+        self._human_render_cameras = dict()
+        self.scene = None
+        self._hidden_objects = []
+        if self._clears % self.REBUILDS_PER_COLLECTION == 0 or "cuda" in str(getattr(self, "device", "cpu")):
+            gc.collect()
+
+    def close(self):
+        super().close()
+        gc.collect()  # what the skipped collections left
 
     @property
     def _default_sensor_configs(self):
