@@ -122,7 +122,7 @@ class KeystepEnv(gymnasium.Env):
         self._episode_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         # PhysX keeps state that set_pose / set_velocity do not reset (an episode after another one drifts by
         # 1e-5-1e-4 m from the grasp on, with identical inputs): once the simulation has stepped, the episode
-        # starts in a rebuilt scene (~0.2 s), so it depends only on its seed
+        # starts in a rebuilt scene (~25 ms more), so it depends only on its seed
         rebuild, self._physics_stepped = self._physics_stepped, False
         self.task.reset(seed=self._episode_seed, options={"variation": int(variation), "reconfigure": rebuild})
         self._keystep = 0
