@@ -27,6 +27,17 @@ def read_columns(path: Path) -> dict[str, list[tuple[int, float]]]:
     return columns
 
 
+def stage2_start(run: Path) -> int | None:
+    """The first step of stage 2, from the run's config (None when unknown or 0)."""
+    import json
+
+    try:
+        config = json.loads((run / "config.json").read_text())["pretrain"]
+        return round(config["stage1_share"] * config["trainer"]["steps"]) or None
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def plot_curves(run: str | Path) -> Path:
     import matplotlib
 
@@ -35,6 +46,7 @@ def plot_curves(run: str | Path) -> Path:
 
     run = Path(run)
     losses, validation = read_columns(run / "metrics.csv"), read_columns(run / "validation.csv")
+    stage2 = stage2_start(run)
     figure, axes = plt.subplots(2, len(LOSS_PANELS), figsize=(4 * len(LOSS_PANELS), 6.5), squeeze=False)
     for column, ((loss, loss_title), (metric, metric_title)) in enumerate(zip(LOSS_PANELS, VALIDATION_PANELS,
                                                                               strict=True)):
@@ -43,11 +55,14 @@ def plot_curves(run: str | Path) -> Path:
             if series:
                 steps, values = zip(*series, strict=True)
                 axis.plot(steps, values, marker="o" if axis is axes[1, column] else None, markersize=3)
+            if stage2:
+                axis.axvline(stage2, color="grey", linestyle=":", linewidth=1)
             axis.set_title(title, fontsize=9)
             axis.set_xlabel("step", fontsize=8)
             axis.grid(alpha=0.3)
         axes[0, column].set_yscale("log")
-    figure.suptitle(f"pre-training {run.name}", fontsize=11)
+    figure.suptitle(f"pre-training {run.name}" + (f" (dotted: stage 2 from step {stage2})" if stage2 else ""),
+                    fontsize=11)
     figure.tight_layout()
     out = run / "curves.png"
     figure.savefig(out, dpi=90)
