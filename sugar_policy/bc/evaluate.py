@@ -121,6 +121,23 @@ def _episode_job(task_id: str, episode_seed: int, variation: int, record: bool, 
     return run_episode(policy, envs[key], task_id, episode_seed, variation, record, Path(out) if out else None)
 
 
+def _chunk_job(chunk: list[tuple]) -> list[tuple[tuple[str, int], dict]]:
+    """Consecutive episodes of one task in one worker (the task's env is built once there), keyed (task, seed)."""
+    return [(job[:2], _episode_job(*job)) for job in chunk]
+
+
+def task_chunks(jobs: list[tuple], workers: int) -> list[list[tuple]]:
+    """Each task's episodes in as few consecutive chunks as keep ``workers`` busy (about two chunks per worker)."""
+    tasks = list(dict.fromkeys(job[0] for job in jobs))
+    pieces = max(1, -(-2 * workers // len(tasks)))
+    chunks = []
+    for task in tasks:
+        mine = [job for job in jobs if job[0] == task]
+        size = -(-len(mine) // pieces)
+        chunks.extend(mine[i:i + size] for i in range(0, len(mine), size))
+    return chunks
+
+
 def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: int,
                    variations: dict[str, list[int]], record: int = 0, out: Path | None = None,
                    commit: str = "unknown", workers: int = 1) -> list[dict]:
@@ -156,10 +173,11 @@ def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: i
         context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
         with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
                                  initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
-            futures = {pool.submit(_episode_job, *job): job[:2] for job in jobs}
+            futures = [pool.submit(_chunk_job, chunk) for chunk in task_chunks(jobs, workers)]
             for future in as_completed(futures):
-                results[futures[future]] = future.result()
-                bar.update(1)
+                done = future.result()
+                results.update(done)
+                bar.update(len(done))
     bar.close()
     return [task_report(policy, task, variations[task], [results[(task, seed + i)] for i in range(episodes)],
                         commit, out) for task in tasks]

@@ -56,3 +56,13 @@ def test_eval_with_two_workers_gives_the_results_of_one(tmp_path):
     for a, b in zip(one, two, strict=True):
         assert a["results"] == b["results"] and a["task"] == b["task"] and a["seeds"] == [200, 201, 202]
     assert (tmp_path / "eval" / "SugarPushButton-v0.json").exists()
+
+
+def test_task_chunks_keep_a_task_together_and_every_worker_busy():
+    from sugar_policy.bc.evaluate import task_chunks
+
+    jobs = [(task, 200 + i, 0, False, None) for task in "abc" for i in range(6)]
+    chunks = task_chunks(jobs, 2)
+    assert sorted(job for chunk in chunks for job in chunk) == sorted(jobs)
+    assert all(len({job[0] for job in chunk}) == 1 for chunk in chunks) and len(chunks) >= 4
+    assert [len(c) for c in task_chunks(jobs, 1)] == [6, 6, 6]
