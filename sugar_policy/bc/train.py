@@ -199,11 +199,13 @@ def model_config_of(config: TrainConfig, text_dim: int) -> ModelConfig:
     return replace(PRESETS[config.preset], **overrides)
 
 
-def check_resumable(layout: RunLayout, config: TrainConfig, resume: bool) -> bool:
+def check_resumable(layout: RunLayout, config, resume: bool, load_saved=None) -> bool:
     """Whether to continue the run in ``layout`` (True) or start it afresh (False); raises when neither fits.
 
     A run killed before its first checkpoint starts afresh, with or without ``resume``. A resumed run must have the
     saved config except for ``RESUMABLE_CHANGES`` and ``out`` (a moved or copied run resumes where it is now).
+    ``config`` is any run config with ``out`` and ``trainer``; ``load_saved(root)`` reads the saved one (default:
+    behaviour cloning's ``TrainConfig``).
     """
     if not layout.config.exists():
         if resume:
@@ -216,7 +218,7 @@ def check_resumable(layout: RunLayout, config: TrainConfig, resume: bool) -> boo
     if not resume:
         raise FileExistsError(f"{layout.root} already holds a run (latest checkpoint {latest.name}); use --resume "
                               "or another --out")
-    saved = load_run_config(layout.root)[0]
+    saved = load_saved(layout.root) if load_saved is not None else load_run_config(layout.root)[0]
     allowed = replace(saved, out=config.out, trainer=replace(saved.trainer, **{k: getattr(config.trainer, k)
                                                                                 for k in RESUMABLE_CHANGES}))
     if allowed != config:

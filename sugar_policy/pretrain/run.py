@@ -20,7 +20,7 @@ from safetensors.torch import save_model
 from tqdm import tqdm
 
 from sugar_envs.files import write_json_atomic
-from sugar_policy.bc.train import config_differences
+from sugar_policy.bc.train import check_resumable
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayout
 from sugar_policy.pretrain.batch import SamplePrepConfig
@@ -43,7 +43,6 @@ PRETRAIN_FORMAT_VERSION = 1
 NO_DECAY = frozenset({"text_pos", "mask_token", "cml_tokens", "cml_pos", "queries", "query_pos", "ref_token",
                       "ref_pos"})
 """Learned tokens of the pre-training model: no weight decay, like biases and norms."""
-RESUMABLE_CHANGES = ("steps", "minutes")
 
 
 def default_trainer() -> TrainerConfig:
@@ -169,28 +168,8 @@ class PretrainData(PretrainDataset):
                                 steps_per_epoch=max(1, len(self) // (batch_size * world)), rank=rank, world=world)
 
 
-def check_resumable(layout: RunLayout, config: PretrainConfig, resume: bool) -> bool:
-    """As behaviour cloning's: a run without a checkpoint starts afresh; a resumed one keeps its config except
-    ``RESUMABLE_CHANGES`` and ``out``."""
-    if not layout.config.exists():
-        if resume:
-            raise FileNotFoundError(f"nothing to resume: {layout.root} holds no run ({RunLayout.CONFIG})")
-        return False
-    latest = layout.latest()
-    if latest is None:
-        tqdm.write(f"{layout.root} holds no checkpoint yet (killed before its first one?): starting it afresh")
-        return False
-    if not resume:
-        raise FileExistsError(f"{layout.root} already holds a run (latest checkpoint {latest.name}); use --resume "
-                              "or another --out")
-    payload = json.loads(layout.config.read_text())
-    saved = PretrainConfig.from_dict(payload["pretrain"])
-    allowed = replace(saved, out=config.out, trainer=replace(saved.trainer, **{k: getattr(config.trainer, k)
-                                                                                for k in RESUMABLE_CHANGES}))
-    if allowed != config:
-        raise ValueError(f"--resume with a config that differs from {layout.config} (only "
-                         f"{', '.join(RESUMABLE_CHANGES)} may change): {config_differences(allowed, config)}")
-    return True
+def saved_pretrain_config(root: Path) -> PretrainConfig:
+    return PretrainConfig.from_dict(json.loads(RunLayout(root).config.read_text())["pretrain"])
 
 
 def corpus_strings(corpora: list[CorpusArrays], prompts: list[str]) -> tuple[set[str], set[str]]:
@@ -210,7 +189,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
 
     rank, world = init_distributed()
     layout = RunLayout(config.out)
-    resume = check_resumable(layout, config, resume)
+    resume = check_resumable(layout, config, resume, load_saved=saved_pretrain_config)
     train_corpora = {name: CorpusArrays(sub_corpus(config.data, name)) for name in ("single", "multi")}
     val_corpora = {}
     if config.val_samples:
