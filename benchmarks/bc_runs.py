@@ -5,6 +5,7 @@ while its episodes are the ones asked for."""
 from __future__ import annotations
 
 import json
+import multiprocessing
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,22 +34,54 @@ def ensure_demos(tasks: tuple[str, ...], demos: int, directory: Path, seed: int,
         collect(CollectConfig(tasks=tuple(missing), demos=demos, out=str(directory), seed=seed, workers=workers))
 
 
-def train_run(config: TrainConfig) -> dict:
-    """Train ``config`` once: a finished run is reused, an unfinished one resumed, one made with another recipe
-    refused. Returns ``train_report.json`` (minutes, steps) of the run's folder."""
+def refuse_other_recipe(config: TrainConfig) -> None:
+    """SystemExit when ``config.out`` holds a run made with another recipe."""
     run_dir = Path(config.out)
-    report_file = run_dir.parent / TRAIN_REPORT
-    layout = RunLayout(run_dir)
-    saved = load_run_config(run_dir)[0] if layout.config.exists() else None
+    saved = load_run_config(run_dir)[0] if RunLayout(run_dir).config.exists() else None
     effective = with_init_lr(config) if config.init is not None else config
     if saved is not None and replace(saved, out=effective.out, data=effective.data) != effective:
         raise SystemExit(f"{run_dir} was trained with another recipe; choose another --out")
+
+
+def train_run(config: TrainConfig) -> dict:
+    """Train ``config`` once: a finished run is reused, an unfinished one resumed, one made with another recipe
+    refused. Returns ``train_report.json`` of the run's folder: minutes and steps of the last (or only) training
+    call, and the step it resumed from (None: trained from the start in one call)."""
+    refuse_other_recipe(config)
+    run_dir = Path(config.out)
+    report_file = run_dir.parent / TRAIN_REPORT
+    layout = RunLayout(run_dir)
     if not report_file.exists():
         start = time.perf_counter()
-        resume = saved is not None and layout.latest() is not None
-        step = SugarPolicy.from_pretrained(train(config, resume=resume)).step
-        write_json_atomic(report_file, {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step})
+        latest = layout.latest() if layout.config.exists() else None
+        resumed_from = None if latest is None else SugarPolicy.from_pretrained(latest).step
+        step = SugarPolicy.from_pretrained(train(config, resume=latest is not None)).step
+        write_json_atomic(report_file, {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step,
+                                        "resumed_from_step": resumed_from})
     return json.loads(report_file.read_text())
+
+
+def _train_with_threads(config: TrainConfig, threads: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    return train_run(config)
+
+
+def train_runs(configs: list[TrainConfig], threads: int | None = None) -> list[dict]:
+    """``train_run`` of every config; the unfinished ones all at once in spawned processes of ``threads`` torch
+    threads each (in this process with torch's default threads when ``threads`` is None). Returns the reports in
+    order. Recipes are checked here first: a refusal in a pool worker would hang the pool."""
+    for config in configs:
+        refuse_other_recipe(config)
+    pending = [c for c in configs if not (Path(c.out).parent / TRAIN_REPORT).exists()]
+    if threads is None:
+        for config in pending:
+            train_run(config)
+    elif pending:
+        with multiprocessing.get_context("spawn").Pool(len(pending)) as pool:
+            pool.starmap(_train_with_threads, [(config, threads) for config in pending])
+    return [json.loads((Path(c.out).parent / TRAIN_REPORT).read_text()) for c in configs]
 
 
 def evaluate_run(run_dir: Path, tasks: list[str], episodes: int, seed: int, workers: int = 1) -> dict[str, dict]:

@@ -22,6 +22,7 @@ resumes an unfinished training, refuses a run made with another recipe, and writ
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -29,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.bc_runs import ensure_demos, evaluate_run, train_run
+from benchmarks.bc_runs import ensure_demos, evaluate_run, train_runs
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, recipe_config
@@ -72,13 +73,16 @@ class LeaderboardConfig:
     """Batch size (None: the recipe's)."""
     workers: int = 2
     """Processes for collecting demos and evaluating."""
+    parallel: int = 2
+    """Trainings at once, each in its own process on 1/parallel of the cores; the recipe's time cap (not an
+    explicit ``--minutes``) is scaled by it, as each run gets that share of the machine. Steps decide the result."""
     quick: bool = False
     """Two tasks, one seed, 10 episodes, 7 minutes of training per run (each still overridable)."""
 
     def __post_init__(self) -> None:
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
-        for name in ("demos", "episodes", "workers"):
+        for name in ("demos", "episodes", "workers", "parallel"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -114,6 +118,10 @@ class LeaderboardConfig:
     def episode_count(self) -> int:
         return min(self.episodes, 10) if self.quick else self.episodes
 
+    def threads_per_run(self) -> int | None:
+        """Torch threads of each parallel training (None: one training at a time, torch's default)."""
+        return None if self.parallel == 1 else max(1, len(os.sched_getaffinity(0)) // self.parallel)
+
 
 def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | None, seed: int, run_dir: Path,
                demos: Path):
@@ -123,6 +131,8 @@ def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | No
     changes = {"seed": seed}
     if config.quick:
         changes["minutes"] = QUICK_MINUTES
+    if changes.get("minutes", trainer.minutes) is not None:
+        changes["minutes"] = changes.get("minutes", trainer.minutes) * config.parallel
     for name in ("steps", "minutes", "batch_size"):
         if getattr(config, name) is not None:
             changes[name] = getattr(config, name)
@@ -224,11 +234,14 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
     timings = {"demos_minutes": (time.perf_counter() - start) / 60}
     rows, successes = [], {}
-    for name, init in arms:
-        for seed in seeds:
-            root = out / "runs" / name / f"seed_{seed}"
-            train_config = run_config(config, tasks, init, seed, root / "run", out / "demos")
-            report = train_run(train_config)
+    jobs = [(name, init, seed) for seed in seeds for name, init in arms]  # a seed's arms train side by side
+    batches = [jobs[i:i + config.parallel] for i in range(0, len(jobs), config.parallel)]
+    for batch in batches:
+        roots = [out / "runs" / name / f"seed_{seed}" for name, _, seed in batch]
+        configs = [run_config(config, tasks, init, seed, root / "run", out / "demos")
+                   for (_, init, seed), root in zip(batch, roots, strict=True)]
+        reports = train_runs(configs, config.threads_per_run())
+        for (name, _, seed), root, report in zip(batch, roots, reports, strict=True):
             start = time.perf_counter()
             evaluations = evaluate_run(root / "run", list(tasks), episodes, config.eval_seed, config.workers)
             timings[f"{name}/seed_{seed}"] = {**report, "eval_minutes": (time.perf_counter() - start) / 60}

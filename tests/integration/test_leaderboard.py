@@ -53,3 +53,19 @@ def test_paired_bootstrap_of_identical_arms_is_zero():
     successes[("a", 0, "x")] = np.array([1.0, 1.0, 1.0])
     point, low, high = paired_bootstrap(successes, "a", "b", (0, 1), ("x", "y"), np.random.default_rng(0))["x"]
     assert point == pytest.approx(100 / 6) and low <= point <= high
+
+
+def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_path):
+    from benchmarks.leaderboard import run_config
+
+    def trainer(**kw):
+        config = LeaderboardConfig(out=str(tmp_path), tasks=TASKS, **kw)
+        return run_config(config, TASKS, None, 0, tmp_path / "run", tmp_path / "demos").trainer
+
+    assert trainer(parallel=1).minutes == 60.0 and trainer(parallel=2).minutes == 120.0
+    assert trainer(parallel=2, minutes=30.0).minutes == 30.0
+    assert trainer(parallel=2, quick=True).minutes == 14.0
+    assert LeaderboardConfig(parallel=1).threads_per_run() is None
+    assert LeaderboardConfig(parallel=2).threads_per_run() >= 1
+    with pytest.raises(ValueError, match="parallel"):
+        LeaderboardConfig(parallel=0)
