@@ -39,6 +39,9 @@ QUICK_TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
 QUICK_MINUTES = 7.0
 """Training cap of each ``--quick`` run: two arms, demos and evaluation in about 20 minutes on 2 cores."""
 BOOTSTRAP_SAMPLES = 2000
+PAPER_REFERENCE = (("SUGAR, scratch", 85.9), ("SUGAR, pre-trained (ShapeNet multi-object)", 93.0),
+                   ("SUGAR, pre-trained (ensemble multi-object)", 93.0), ("PolarNet", 89.8), ("Hiveformer", 83.3))
+"""Ten-task mean success (%) published in the SUGAR paper (Table 4): RLBench scenes, 100 demos per task."""
 
 
 @dataclass(frozen=True)
@@ -193,6 +196,10 @@ def markdown(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: t
         mean = diff["mean"]
         lines.append(f"| {arm} − scratch (95% CI) | {mean[0]:+.1f} [{mean[1]:+.1f}, {mean[2]:+.1f}] | "
                      + " | ".join(cells) + " |")
+    lines += ["", "For reference only, another benchmark: ten-task means published in the SUGAR paper (Table 4) on "
+              "RLBench's scenes with 100 demos per task; not comparable to the rows above.", "",
+              "| method (RLBench, 100 demos) | mean |", "|---|---|"]
+    lines += [f"| {name} | {value:.1f} |" for name, value in PAPER_REFERENCE]
     return "\n".join(lines) + "\n"
 
 

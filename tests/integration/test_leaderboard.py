@@ -34,7 +34,7 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
     assert pretrained["trainer"]["optim"]["lr"] == pytest.approx(0.4 * scratch["trainer"]["optim"]["lr"])
     assert (board / "runs" / "pretrained" / "seed_0" / "run" / "init_report.json").exists()
     table = (board / "leaderboard.md").read_text()
-    assert "pretrained − scratch" in table and "ReachTarget" in table
+    assert "pretrained − scratch" in table and "ReachTarget" in table and "RLBench" in table
     assert (board / "leaderboard.png").stat().st_size > 1000
     assert json.loads((board / "results.json").read_text())["differences"]["pretrained"]["mean"]
     report = (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text()
