@@ -103,3 +103,21 @@ def evaluate_run(run_dir: Path, tasks: list[str], episodes: int, seed: int, work
                                      commit=git_commit(), workers=workers):
             reports[report["task"]] = report
     return {task: reports[task] for task in tasks}
+
+
+def heldout_run(run_dir: Path, tasks: list[str], data: Path) -> dict[str, dict]:
+    """Teacher-forced keystep errors (``sugar-bc heldout``) of a finished run on the held-out demos in ``data``, per
+    task (``<run>/../heldout/<task>.json``), computed where missing or made on another checkpoint step."""
+    from sugar_policy.bc.heldout import keystep_errors, write_report
+
+    out = run_dir.parent / "heldout"
+    policy = SugarPolicy.from_pretrained(run_dir, "cpu")
+    reports = {}
+    for task in tasks:
+        path = out / f"{task}.json"
+        report = json.loads(path.read_text()) if path.exists() else None
+        if report is None or report["step"] != policy.step or report["data"] != str(data):
+            report = keystep_errors(policy, data, task)
+            write_report(report, out)
+        reports[task] = report
+    return reports

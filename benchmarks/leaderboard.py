@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.bc_runs import ensure_demos, evaluate_run, train_runs
+from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, train_runs
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, recipe_config
@@ -68,6 +68,10 @@ class LeaderboardConfig:
     """Evaluation episodes per task (``--quick``: 10)."""
     eval_seed: int = 200
     """Seed of the first evaluation episode (the protocol's test scenes)."""
+    heldout_demos: int = 20
+    """Held-out demos per task for every run's teacher-forced keystep errors (``sugar-bc heldout``; 0: none)."""
+    heldout_seed: int = 1000
+    """Seed of the first held-out demo (no training demo or evaluation episode uses it)."""
     steps: int | None = None
     """Training steps (None: the recipe's)."""
     minutes: float | None = None
@@ -89,6 +93,8 @@ class LeaderboardConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if isinstance(self.heldout_demos, bool) or not isinstance(self.heldout_demos, int) or self.heldout_demos < 0:
+            raise ValueError(f"heldout_demos must be an int >= 0, got {self.heldout_demos!r}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
         names = [name for name, _ in self.arms()]
@@ -175,6 +181,28 @@ def paired_bootstrap(successes: dict, arm: str, base: str, seeds: tuple[int, ...
     return out
 
 
+def refuse_shared_seeds(tasks: tuple[str, ...], train: Path, heldout: Path) -> None:
+    """ValueError when a held-out demo has the seed of a training demo (collection skips seeds the expert fails, so
+    the seed ranges are checked on the files)."""
+    from sugar_policy.bc.demo_format import DemoFile, demo_path
+
+    for task in tasks:
+        with DemoFile(demo_path(train, task), task_id=task) as a, DemoFile(demo_path(heldout, task), task_id=task) as b:
+            shared = sorted(set(a.seeds) & set(b.seeds))
+        if shared:
+            raise ValueError(f"{task}: held-out demos share seeds {shared[:5]} with the training demos; "
+                             "choose another --heldout-seed")
+
+
+def keystep_summary(report: dict | None) -> dict:
+    """A run's held-out errors on one task: per-keystep median position error (cm) and the share of keysteps whose
+    median lies below 2 cm (empty without held-out demos)."""
+    if report is None:
+        return {}
+    positions = [row["position_median_cm"] for row in report["keysteps"]]
+    return {"heldout_position_cm": positions, "heldout_keysteps_below_2cm": float(np.mean(np.array(positions) < 2))}
+
+
 def short(task: str) -> str:
     return task.removeprefix("Sugar").removesuffix("-v0")
 
@@ -196,6 +224,16 @@ def markdown(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: t
         mean = diff["mean"]
         lines.append(f"| {arm} − scratch (95% CI) | {mean[0]:+.1f} [{mean[1]:+.1f}, {mean[2]:+.1f}] | "
                      + " | ".join(cells) + " |")
+    if rows and "heldout_position_cm" in rows[0]:
+        error = {(r["arm"], r["seed"], r["task"]): float(np.mean(r["heldout_position_cm"])) for r in rows}
+        lines += ["", "Held-out position error: mean over a task's keysteps of the per-keystep median (cm, teacher-"
+                  "forced on the held-out demos, `sugar-bc heldout`), mean ± std over seeds", "", header,
+                  "|---|---|" + "---|" * len(tasks)]
+        for arm in arms:
+            per_task = [[error[(arm, s, t)] for s in seeds] for t in tasks]
+            means = [float(np.mean([error[(arm, s, t)] for t in tasks])) for s in seeds]
+            lines.append(f"| {arm} | {np.mean(means):.2f} ± {np.std(means):.2f} | "
+                         + " | ".join(f"{np.mean(v):.2f} ± {np.std(v):.2f}" for v in per_task) + " |")
     lines += ["", "For reference only, another benchmark: ten-task means published in the SUGAR paper (Table 4) on "
               "RLBench's scenes with 100 demos per task; not comparable to the rows above.", "",
               "| method (RLBench, 100 demos) | mean |", "|---|---|"]
@@ -239,6 +277,9 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     arms = config.arms()
     start = time.perf_counter()
     ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
+    if config.heldout_demos:
+        ensure_demos(tasks, config.heldout_demos, out / "heldout_demos", config.heldout_seed, workers=config.workers)
+        refuse_shared_seeds(tasks, out / "demos", out / "heldout_demos")
     timings = {"demos_minutes": (time.perf_counter() - start) / 60}
     rows, successes = [], {}
     jobs = [(name, init, seed) for seed in seeds for name, init in arms]  # a seed's arms train side by side
@@ -253,13 +294,15 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
             evaluations = evaluate_run(root / "run", list(tasks), episodes, config.eval_seed, config.workers)
             timings[f"{name}/seed_{seed}"] = {**report, "eval_minutes": (time.perf_counter() - start) / 60}
             saved = json.loads((root / "run" / "config.json").read_text())["train"]
+            heldout = heldout_run(root / "run", list(tasks), out / "heldout_demos") if config.heldout_demos else {}
             for task in tasks:
                 result = evaluations[task]
                 successes[(name, seed, task)] = np.array([r["success"] for r in result["results"]], float)
                 rows.append({"arm": name, "seed": seed, "task": task, "successes": result["successes"],
                              "episodes": result["episodes"], "ci95": list(wilson_interval(result["successes"],
                                                                                           result["episodes"])),
-                             "checkpoint": result["checkpoint"], "commit": result["commit"], "recipe": saved})
+                             "checkpoint": result["checkpoint"], "commit": result["commit"], "recipe": saved,
+                             **keystep_summary(heldout.get(task))})
     rng = np.random.default_rng(0)
     differences = {name: paired_bootstrap(successes, name, "scratch", seeds, tasks, rng) for name, _ in arms[1:]}
     names = [name for name, _ in arms]

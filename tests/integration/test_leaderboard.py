@@ -22,12 +22,13 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
                             trainer=TrainerConfig(steps=2, batch_size=2, save_every=2, device="cpu",
                                                   optim=OptimConfig(warmup_steps=1))))
     config = LeaderboardConfig(out=str(tmp_path / "board"), pretrained=str(tmp_path / "pre"), tasks=TASKS, demos=1,
-                               seeds=(0,), episodes=2, steps=2, workers=1)
+                               seeds=(0,), episodes=2, steps=2, workers=1, heldout_demos=1)
     results = run_leaderboard(config)
     board = tmp_path / "board"
     assert {(r["arm"], r["task"]) for r in results["runs"]} == {(a, t) for a in ("scratch", "pretrained")
                                                                 for t in TASKS}
     for row in results["runs"]:
+        assert len(row["heldout_position_cm"]) >= 1 and 0 <= row["heldout_keysteps_below_2cm"] <= 1
         assert row["episodes"] == 2 and 0 <= row["ci95"][0] <= row["ci95"][1] <= 1 and row["recipe"]["recipe"]
     pretrained = json.loads((board / "runs" / "pretrained" / "seed_0" / "run" / "config.json").read_text())["train"]
     scratch = json.loads((board / "runs" / "scratch" / "seed_0" / "run" / "config.json").read_text())["train"]
@@ -35,6 +36,7 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
     assert (board / "runs" / "pretrained" / "seed_0" / "run" / "init_report.json").exists()
     table = (board / "leaderboard.md").read_text()
     assert "pretrained − scratch" in table and "ReachTarget" in table and "RLBench" in table
+    assert "Held-out position error" in table
     assert (board / "leaderboard.png").stat().st_size > 1000
     assert json.loads((board / "results.json").read_text())["differences"]["pretrained"]["mean"]
     report = (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text()
@@ -42,6 +44,8 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
     assert (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text() == report
     with pytest.raises(SystemExit, match="another recipe"):
         run_leaderboard(LeaderboardConfig(**{**config.__dict__, "steps": 3}))
+    with pytest.raises(ValueError, match="share seeds"):
+        run_leaderboard(LeaderboardConfig(**{**config.__dict__, "out": str(tmp_path / "other"), "heldout_seed": 0}))
 
 
 def test_paired_bootstrap_of_identical_arms_is_zero():
