@@ -7,12 +7,18 @@ env retries each keystep like SUGAR's evaluator. Writes ``<out>/<task_id>.json``
 
 from __future__ import annotations
 
+import contextlib
 import math
+import multiprocessing
+import os
+import threading
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from sugar_envs.catalog import task_sources
 from sugar_envs.files import write_json_atomic
 from sugar_policy.model.policy import SugarPolicy
 
@@ -106,8 +112,16 @@ def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, v
 _worker: dict = {}
 
 
+SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+"""One core per process when several evaluate: lavapipe and OpenMP otherwise each spread over every core and the
+processes thrash (as in ``sugar-bc collect``). Rendering gives the same pixels with any thread count."""
+
+
 def _init_worker(policy_dir: str, device: str) -> None:
     import torch
+
+    for key, value in SINGLE_THREAD_ENV.items():
+        os.environ.setdefault(key, value)
 
     torch.set_num_threads(1)  # as the parent: the policy's arithmetic must not depend on --workers
     _worker.update(policy=SugarPolicy.from_pretrained(policy_dir, device), envs={})
@@ -126,8 +140,10 @@ def _chunk_job(chunk: list[tuple]) -> list[tuple[tuple[str, int], dict]]:
     return [(job[:2], _episode_job(*job)) for job in chunk]
 
 
-def task_chunks(jobs: list[tuple], workers: int) -> list[list[tuple]]:
-    """Each task's episodes in as few consecutive chunks as keep ``workers`` busy (about two chunks per worker)."""
+def task_chunks(jobs: list[tuple], workers: int, episode_cost: dict[str, float] | None = None) -> list[list[tuple]]:
+    """Each task's episodes in as few consecutive chunks as keep ``workers`` busy (about two chunks per worker),
+    the costliest first (``episode_cost[task]`` per episode, default 1), so that the last chunks to finish are
+    short ones and no process idles long at the end."""
     tasks = list(dict.fromkeys(job[0] for job in jobs))
     pieces = max(1, -(-2 * workers // len(tasks)))
     chunks = []
@@ -135,15 +151,110 @@ def task_chunks(jobs: list[tuple], workers: int) -> list[list[tuple]]:
         mine = [job for job in jobs if job[0] == task]
         size = -(-len(mine) // pieces)
         chunks.extend(mine[i:i + size] for i in range(0, len(mine), size))
-    return chunks
+    cost = episode_cost or {}
+    return sorted(chunks, key=lambda chunk: -len(chunk) * cost.get(chunk[0][0], 1.0))  # stable: ties keep order
+
+
+class _ChunkQueue:
+    """Chunks handed out one at a time to this process and to the feeder thread; ``stop`` hands out no more."""
+
+    def __init__(self, chunks: list[list[tuple]]):
+        self._chunks, self._lock, self._stopped = iter(chunks), threading.Lock(), False
+
+    def take(self) -> list[tuple] | None:
+        with self._lock:
+            return None if self._stopped else next(self._chunks, None)
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+
+
+class _Feeder(threading.Thread):
+    """Keeps one chunk in flight per spawned worker until the queue is empty; results and the first error are
+    kept for the main thread."""
+
+    def __init__(self, pool, queue: _ChunkQueue, workers: int, bar):
+        super().__init__(daemon=True)
+        self.pool, self.queue, self.workers, self.bar = pool, queue, workers, bar
+        self.results: list = []
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            flying = set()
+            while True:
+                while len(flying) < self.workers and (chunk := self.queue.take()) is not None:
+                    flying.add(self.pool.submit(_chunk_job, chunk))
+                if not flying:
+                    return
+                done, flying = wait(flying, return_when=FIRST_COMPLETED)
+                for future in done:
+                    self.results.append(future.result())
+                    self.bar.update(len(self.results[-1]))
+        except BaseException as error:  # noqa: BLE001  (re-raised in the main thread)
+            self.queue.stop()
+            self.error = error
+
+
+@contextlib.contextmanager
+def _single_threaded_env():
+    """``SINGLE_THREAD_ENV`` (where unset) for the spawned workers, and for this process's renderer unless it
+    started earlier (its thread count is then fixed); the previous values come back afterwards."""
+    saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
+    for key, value in SINGLE_THREAD_ENV.items():
+        os.environ.setdefault(key, value)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def _run_here(chunk: list[tuple], bar) -> list:
+    out = [(job[:2], _episode_job(*job)) for job in chunk]
+    bar.update(len(chunk))
+    return out
+
+
+def _run_chunks(chunks: list[list[tuple]], workers: int, policy: SugarPolicy, bar):
+    """Yield every chunk's results. This process takes chunks itself while ``workers - 1`` spawned processes start
+    up and take the others: a spawned worker needs seconds (imports, policy, text encoder) before its first
+    episode, time in which this process, which already holds the policy, would otherwise idle."""
+    queue = _ChunkQueue(chunks)
+    if workers == 1:
+        while (chunk := queue.take()) is not None:
+            yield _run_here(chunk, bar)
+        return
+    context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
+    with _single_threaded_env(), ProcessPoolExecutor(
+            workers - 1, mp_context=context, initializer=_init_worker,
+            initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
+        feeder = _Feeder(pool, queue, workers - 1, bar)
+        feeder.start()
+        try:
+            while feeder.error is None and (chunk := queue.take()) is not None:
+                yield _run_here(chunk, bar)
+        except BaseException:
+            queue.stop()  # the spawned workers finish what they hold and take nothing more
+            raise
+        finally:
+            feeder.join()
+    if feeder.error is not None:
+        raise feeder.error
+    yield from feeder.results
 
 
 def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: int,
                    variations: dict[str, list[int]], record: int = 0, out: Path | None = None,
                    commit: str = "unknown", workers: int = 1) -> list[dict]:
-    """Every task's ``evaluate_task`` report, the episodes spread over ``workers`` processes (each loads the policy
-    from its saved directory and keeps one env per task). Episodes depend only on their seed, and the policy runs
-    on one thread in every process, so the results are those of ``workers=1``, episode by episode."""
+    """Every task's ``evaluate_task`` report, the episodes spread over ``workers`` processes: this one and
+    ``workers - 1`` spawned ones (each loads the policy from its saved directory); every process keeps one env per
+    task. Episodes depend only on their seed, and the policy runs on one thread in every process, so the results
+    are those of ``workers=1``, episode by episode."""
     import torch
     from tqdm import tqdm
 
@@ -153,31 +264,20 @@ def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: i
     jobs = [(task, seed + i, variations[task][i % len(variations[task])], i < record, str(out) if out else None)
             for task in tasks for i in range(episodes)]
     bar = tqdm(total=len(jobs), desc="eval", unit="episode")
+    # an episode that fails runs to the task's keystep limit: the limit is the best cost guess before running
+    limits = {task: source.keystep_limit for task, source in task_sources().items()}
+    chunks = task_chunks(jobs, workers, limits) if workers > 1 else [jobs]
+    if workers > 1 and policy.source is None:
+        raise ValueError("evaluating with workers > 1 needs a saved policy (its directory is what workers load)")
     results: dict[tuple[str, int], dict] = {}
-    if workers == 1:
-        _worker.update(policy=policy, envs={})
-        try:
-            for job in jobs:
-                results[job[:2]] = _episode_job(*job)
-                bar.update(1)
-        finally:
-            for env in _worker["envs"].values():
-                env.close()
-            _worker.clear()
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        if policy.source is None:
-            raise ValueError("evaluating with workers > 1 needs a saved policy (its directory is what workers load)")
-        context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                 initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
-            futures = [pool.submit(_chunk_job, chunk) for chunk in task_chunks(jobs, workers)]
-            for future in as_completed(futures):
-                done = future.result()
-                results.update(done)
-                bar.update(len(done))
+    _worker.update(policy=policy, envs={})
+    try:
+        for done in _run_chunks(chunks, workers, policy, bar):
+            results.update(done)
+    finally:
+        for env in _worker["envs"].values():
+            env.close()
+        _worker.clear()
     bar.close()
     return [task_report(policy, task, variations[task], [results[(task, seed + i)] for i in range(episodes)],
                         commit, out) for task in tasks]

@@ -66,3 +66,5 @@ def test_task_chunks_keep_a_task_together_and_every_worker_busy():
     assert sorted(job for chunk in chunks for job in chunk) == sorted(jobs)
     assert all(len({job[0] for job in chunk}) == 1 for chunk in chunks) and len(chunks) >= 4
     assert [len(c) for c in task_chunks(jobs, 1)] == [6, 6, 6]
+    costly_first = task_chunks(jobs, 1, {"a": 1.0, "b": 5.0, "c": 2.0})
+    assert [chunk[0][0] for chunk in costly_first] == ["b", "c", "a"]
