@@ -96,7 +96,7 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     prompt_features = torch.stack([bank.sentence(p) for p in prompts]).to(device)
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(VALIDATION_SEED)
-        for chunk, batch in tqdm(list(batches(dataset, "single", config.samples, config.batch_size)),
+        for chunk, batch, _ in tqdm(list(batches(dataset, "single", config.samples, config.batch_size)),
                                  desc="recognition", unit="batch"):
             cats = [single.meta[k]["objects"][0]["category"] for k in chunk]
             labels = torch.tensor([categories.index(c) for c in cats], device=device)
@@ -106,9 +106,10 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                 if chosen:
                     recognition(model, subset(batch, chosen).to(device), prompt_features, labels[chosen], totals,
                                 prefix=group)
-        for chunk, batch in tqdm(list(batches(dataset, "multi", config.samples, config.batch_size)),
-                                 desc="grounding + instances", unit="batch"):
-            scene_tasks(model, batch.to(device), *object_and_plane_masks(dataset, chunk), totals)
+        for _, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
+                                    total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
+                                    desc="grounding + instances", unit="batch"):
+            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals)
     report = {
         "recognition": {
             **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},

@@ -161,18 +161,19 @@ def grasp_precision(model, batch: PretrainBatch, totals: MetricTotals, top: int 
 
 
 def batches(dataset: PretrainDataset, kind: str, count: int, batch_size: int):
+    """(indices, batch, prepared samples) of the first ``count`` samples of ``kind``."""
     start, size = dataset.offsets[kind]
     indices = list(range(start, start + min(count, size)))
     for first in range(0, len(indices), batch_size):
         chunk = indices[first:first + batch_size]
-        yield chunk, PretrainBatch.collate([dataset[k] for k in chunk])
+        items = [dataset[k] for k in chunk]
+        yield chunk, PretrainBatch.collate(items), items
 
 
-def object_and_plane_masks(dataset: PretrainDataset, chunk: list[int]) -> tuple[list, list]:
-    """The object instances (K, N) and the kept plane (N,) of each sample, as ``dataset`` prepared them."""
+def object_and_plane_masks(items: list[dict]) -> tuple[list, list]:
+    """The object instances (K, N) and the kept plane (N,) of each prepared sample."""
     objects, planes = [], []
-    for k in chunk:
-        item = dataset[k]
+    for item in items:
         masks = torch.as_tensor(item["instance_masks"])
         is_plane = torch.as_tensor(item["instance_features"]).abs().sum(1) == 0
         objects.append(masks[~is_plane])
@@ -204,7 +205,7 @@ class Validator:
             for kind in ("single", "multi", "grasp"):
                 if self.dataset.offsets[kind][1] == 0:
                     continue
-                for chunk, batch in batches(self.dataset, kind, self.count, self.batch_size):
+                for chunk, batch, items in batches(self.dataset, kind, self.count, self.batch_size):
                     batch = batch.to(device)
                     if kind == "single":
                         masked_points(model, batch, totals, "single")
@@ -213,7 +214,7 @@ class Validator:
                         recognition(model, batch, self.prompt_features.to(device), labels, totals)
                     elif kind == "multi":
                         masked_points(model, batch, totals, "multi")
-                        scene_tasks(model, batch, *object_and_plane_masks(self.dataset, chunk), totals)
+                        scene_tasks(model, batch, *object_and_plane_masks(items), totals)
                     else:
                         grasp_precision(model, batch, totals)
         metrics = {name: totals.mean(name) for name in totals.values}
