@@ -12,6 +12,8 @@ scenes-inspect  summarise a corpus; --render draws samples (cloud, instances, gr
 grasps    compute every catalogue object's grasp library once and verify a sample by a simulated close-and-lift
 pretrain  SUGAR's pre-training of the encoder and prompt decoder on a scene corpus (five tasks, resumable)
 pretrain-eval  a pre-trained checkpoint on held-out scenes: recognition, grounding, instances, grasps
+image-teacher  CLIP image features of every corpus sample's rendered views (a CLIP model you supply), for
+          pretrain --image-teacher (resumable)
 
 Every option comes from a config dataclass (tyro builds the parser from the types, defaults and field
 docstrings, so each default is written once, in the config).
@@ -34,6 +36,7 @@ from sugar_policy.bc.evaluate import EvalConfig
 from sugar_policy.bc.heldout import HeldoutConfig
 from sugar_policy.bc.train import TrainConfig
 from sugar_policy.pretrain.evaluate import PretrainEvalConfig
+from sugar_policy.pretrain.image_teacher import ImageTeacherConfig
 from sugar_policy.pretrain.run import PretrainConfig
 
 LEGACY_FLAGS = {
@@ -306,6 +309,26 @@ def run_scenes_inspect(command: ScenesInspectCommand) -> int:
     return 0
 
 
+def run_image_teacher(config: ImageTeacherConfig) -> int:
+    from sugar_envs.scenes.shards import read_corpus_info
+    from sugar_envs.scenes.views import sample_views
+    from sugar_policy.pretrain.image_teacher import CLIPImageEncoder, compute_image_features, sub_corpora
+
+    roots = sub_corpora(config.data)
+    encoder = CLIPImageEncoder(config.clip, config.device)
+    try:
+        for root in roots:
+            count = int(read_corpus_info(root)["count"])
+            path = compute_image_features(root, encoder, count,
+                                          lambda start, root=root: sample_views(root, config.image_size, start),
+                                          config.image_size)
+            print(f"wrote {path} ({count} samples, {encoder.feature_dim} features, teacher {encoder.id})")
+    except KeyboardInterrupt:
+        print("\ninterrupted: every finished part is kept; run the same command again to resume", file=sys.stderr)
+        return 130
+    return 0
+
+
 COMMANDS = {
     "collect": (CollectConfig, run_collect),
     "inspect": (InspectCommand, run_inspect),
@@ -318,6 +341,7 @@ COMMANDS = {
     "grasps": (GraspsConfig, run_grasps),
     "pretrain": (PretrainCommand, run_pretrain),
     "pretrain-eval": (PretrainEvalConfig, run_pretrain_eval),
+    "image-teacher": (ImageTeacherConfig, run_image_teacher),
 }
 
 

@@ -307,8 +307,8 @@ class RenderStage:
         self.pool[obj.key] = entity
         return entity
 
-    def render(self, objects: list[CatalogueObject], poses: list[np.ndarray],
-               camera_poses: list[np.ndarray]) -> Rendered:
+    def _pose(self, objects: list[CatalogueObject], poses: list[np.ndarray], camera_poses: list[np.ndarray]) -> list:
+        """Show ``objects`` at ``poses`` (world 4x4) and place the first cameras; returns those cameras."""
         self.prepare(objects)
         for entity in self.shown:  # before building: an evicted visual leaves the scene then
             entity.set_pose(sapien.Pose(p=[0, 0, PARK_DEPTH]))
@@ -319,6 +319,25 @@ class RenderStage:
         for camera, pose in zip(cameras, camera_poses, strict=True):
             camera.entity.set_pose(sapien.Pose(pose))
         self.scene.update_render()
+        return cameras
+
+    def pictures(self, objects: list[CatalogueObject], poses: list[np.ndarray],
+                 camera_poses: list[np.ndarray]) -> np.ndarray:
+        """(C, H, W, 3) uint8 colour pictures of ``objects`` at ``poses`` from each camera pose (the image teacher's
+        views)."""
+        pictures = []
+        for camera in self._pose(objects, poses, camera_poses):
+            camera.take_picture()
+            colour = camera.get_picture("Color")[..., :3]
+            if colour.dtype != np.uint8:
+                colour = np.clip(colour * 255 + 0.5, 0, 255).astype(np.uint8)
+            pictures.append(colour)
+        return np.stack(pictures)
+
+    def render(self, objects: list[CatalogueObject], poses: list[np.ndarray],
+               camera_poses: list[np.ndarray]) -> Rendered:
+        cameras = self._pose(objects, poses, camera_poses)
+        shown = self.shown
         parts = [camera_points(c) for c in cameras]
         return Rendered(
             xyz=np.concatenate([p[0] for p in parts]), rgb=np.concatenate([p[1] for p in parts]),

@@ -44,6 +44,8 @@ class CorpusArrays:
         self.root = Path(root)
         info = read_corpus_info(self.root)
         self.info = info
+        self.image_features: np.ndarray | None = None
+        """(S, F) image-teacher features (``pretrain --image-teacher``), or None."""
         count, shard_size = int(info["count"]), int(info["shard_size"])
         points, instances, grasp_index, poses, self.meta = [], [], [], [], []
         table_rows = 0
@@ -162,6 +164,9 @@ class PretrainDataset(Dataset):
         if kind == "grasp":
             item.update(grasp_valid=prepared.grasp_valid, grasp_pose=prepared.grasp_pose)
             return item
+        image_features = self.corpora[SOURCE_OF[kind]].image_features
+        if image_features is not None:
+            item["image_teacher"] = image_features[i]
         if kind == "single":
             descriptions = raw["objects"][0]["descriptions"]
             item["teacher"] = self.bank.sentence(descriptions[int(rng.integers(len(descriptions)))])
@@ -274,6 +279,8 @@ class PretrainBatch:
     """(B, G, S) kNN members."""
     teacher: torch.Tensor | None = None
     """(B, F) text-teacher feature of each cloud (description or caption)."""
+    image_teacher: torch.Tensor | None = None
+    """(B, F_img) image-teacher feature of each cloud (its views' CLIP embedding), where one is configured."""
     instance_masks: list[torch.Tensor] | None = None
     """Per sample (K_b, N) bool masks of the target instances."""
     instance_features: list[torch.Tensor] | None = None
@@ -323,6 +330,8 @@ class PretrainBatch:
             batch.grasp_valid, batch.grasp_pose = stack("grasp_valid", torch.bool), stack("grasp_pose", torch.float32)
             return batch
         batch.teacher = stack("teacher", torch.float32)
+        if "image_teacher" in items[0]:
+            batch.image_teacher = stack("image_teacher", torch.float32)
         if kind == "multi":
             batch.instance_masks = [torch.as_tensor(item["instance_masks"]) for item in items]
             batch.instance_features = [item["instance_features"] for item in items]

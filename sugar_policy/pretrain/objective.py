@@ -65,8 +65,9 @@ class PretrainLossConfig:
 class PretrainObjective:
     """``objective(model, batch) -> (total, scalars)`` for the shared Trainer."""
 
-    metric_names = ("total", "mpm", "mpm_xyz", "mpm_colour", "cml", "ins", "ins_mask_bce", "ins_mask_dice",
-                    "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "gps", "gps_bce", "gps_pose")
+    metric_names = ("total", "mpm", "mpm_xyz", "mpm_colour", "cml", "cml_text", "cml_image", "ins", "ins_mask_bce",
+                    "ins_mask_dice", "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "gps", "gps_bce",
+                    "gps_pose")
 
     def __init__(self, config: PretrainLossConfig):
         self.config = config
@@ -83,7 +84,15 @@ class PretrainObjective:
             losses["mpm"], parts = chamfer_with_colour(out["mpm"].pred, out["mpm"].target, c.colour_weight)
             scalars.update(mpm_xyz=float(parts["xyz"].detach()), mpm_colour=float(parts["colour"].detach()))
         if "cml" in out:
-            losses["cml"] = cml_loss(out["cml"][1], batch.teacher)
+            image, text = out["cml"]
+            losses["cml"] = cml_loss(text, batch.teacher)
+            scalars["cml_text"] = float(losses["cml"].detach())
+            if image is not None:
+                if batch.image_teacher is None:
+                    raise ValueError("the model has an image head but the batch holds no image-teacher features")
+                image_loss = cml_loss(image, batch.image_teacher)
+                scalars["cml_image"] = float(image_loss.detach())
+                losses["cml"] = losses["cml"] + image_loss
         if "ins" in out:
             ins = out["ins"]
             matches = match_instances(ins.mask_logits, ins.objectness_logits, ins.features, batch.instance_masks,

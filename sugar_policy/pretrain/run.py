@@ -74,6 +74,9 @@ class PretrainConfig:
     """Instances with fewer points are no segmentation targets (SUGAR: 32)."""
     expressions_per_scene: int = 1
     """Referring expressions grounded per multi-object scene and step (decoder passes on one shared encoding)."""
+    image_teacher: str | None = None
+    """CLIP directory (transformers format) whose features ``sugar-bc image-teacher`` stored in ``single`` and
+    ``multi``: cross-modal learning then also regresses them from the [img] token. None: the text teacher only."""
     prep: SamplePrepConfig = field(default_factory=SamplePrepConfig)
     """Plane kept or not, rotation about the vertical."""
     loss: PretrainLossConfig = field(default_factory=PretrainLossConfig)
@@ -189,8 +192,18 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
 
     rank, world = init_distributed()
     layout = RunLayout(config.out)
+    if config.image_teacher is not None:  # the head's size is part of the config a resumed run is checked against
+        from sugar_policy.pretrain.image_teacher import image_feature_dim
+
+        dim = image_feature_dim(sub_corpus(config.data, "single"), config.image_teacher)
+        config = replace(config, heads=replace(config.heads, image_teacher_dim=dim))
     resume = check_resumable(layout, config, resume, load_saved=saved_pretrain_config)
     train_corpora = {name: CorpusArrays(sub_corpus(config.data, name)) for name in ("single", "multi")}
+    if config.image_teacher is not None:
+        from sugar_policy.pretrain.image_teacher import load_image_features
+
+        for arrays in train_corpora.values():
+            arrays.image_features = load_image_features(arrays.root, config.image_teacher, len(arrays))
     val_corpora = {}
     if config.val_samples:
         val_corpora = {name: CorpusArrays(sub_corpus(config.data, f"val-{name}")) for name in ("single", "multi")}

@@ -197,3 +197,19 @@ def test_samples_do_not_depend_on_physx_settings_left_by_other_code(grasp_cache)
     after = make_sample(OPTIONS, 4, 0, grasp_cache=grasp_cache)
     np.testing.assert_array_equal(before["points"], after["points"])
     assert before["objects"] == after["objects"]
+
+
+def test_views_re_render_a_sample_from_its_stored_poses(reference):
+    from sugar_envs.scenes.views import sample_views
+
+    size = OPTIONS.image_size
+    views = dict(sample_views(reference, size, start=1))
+    assert sorted(views) == list(range(1, COUNT))
+    for sample in list(read_samples(reference))[1:3]:
+        pictures = views[sample["index"]]
+        assert pictures.dtype == np.uint8 and pictures.shape == (len(sample["camera_poses"]), size, size, 3)
+        # the cloud's colours are pixels of the views it was fused from: the re-rendered views hold them again
+        pixels = {tuple(p) for p in pictures.reshape(-1, 3)}
+        colours = np.round(sample["points"][:, 3:6] * 255).astype(np.uint8)
+        found = np.mean([tuple(c) in pixels for c in colours])
+        assert found > 0.95, found
