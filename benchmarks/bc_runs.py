@@ -84,34 +84,59 @@ def train_runs(configs: list[TrainConfig], threads: int | None = None) -> list[d
     return [json.loads((Path(c.out).parent / TRAIN_REPORT).read_text()) for c in configs]
 
 
-def evaluate_run(run_dir: Path, tasks: list[str], episodes: int, seed: int, workers: int = 1) -> dict[str, dict]:
-    """Per-task evaluation reports of a run (``<run>/../eval/<task>.json``), computed where missing or made on other
-    episodes."""
-    out = run_dir.parent / "eval"
+def evaluate_run(run_dir: Path, tasks: list[str], episodes: int, seed: int, workers: int = 1,
+                 checkpoint: Path | None = None, out: Path | None = None) -> dict[str, dict]:
+    """Per-task evaluation reports of a run's ``checkpoint`` (default: its latest) in ``out`` (default
+    ``<run>/../eval/<task>.json``), computed where missing or made on other episodes or another checkpoint."""
+    out = run_dir.parent / "eval" if out is None else out
+    policy = SugarPolicy.from_pretrained(checkpoint or run_dir, "cpu")
     wanted = list(range(seed, seed + episodes))
     reports, missing = {}, []
     for task in tasks:
         path = out / f"{task}.json"
         report = json.loads(path.read_text()) if path.exists() else None
-        if report is not None and report["seeds"] == wanted:
+        if report is not None and report["seeds"] == wanted and report["checkpoint"] == str(policy.source):
             reports[task] = report
         else:
             missing.append(task)
     if missing:
-        policy = SugarPolicy.from_pretrained(run_dir, "cpu")
         for report in evaluate_tasks(policy, missing, episodes, seed, {task: [0] for task in missing}, out=out,
                                      commit=git_commit(), workers=workers):
             reports[report["task"]] = report
     return {task: reports[task] for task in tasks}
 
 
-def heldout_run(run_dir: Path, tasks: list[str], data: Path) -> dict[str, dict]:
-    """Teacher-forced keystep errors (``sugar-bc heldout``) of a finished run on the held-out demos in ``data``, per
-    task (``<run>/../heldout/<task>.json``), computed where missing or made on another checkpoint step."""
+SELECTION_FILE = "selection.json"
+
+
+def select_checkpoint(run_dir: Path, tasks: list[str], candidates: int, episodes: int, seed: int,
+                      workers: int = 1) -> Path:
+    """The best of a run's last ``candidates`` checkpoints by mean success over ``tasks`` on validation episodes
+    (``episodes`` per task from ``seed``; the later checkpoint wins a tie), as the evaluation protocol selects
+    one. Each candidate's reports go to ``<run>/../selection/<checkpoint>/``, the scores to ``selection.json``."""
+    checkpoints = RunLayout(run_dir).intact_checkpoints()[-candidates:]
+    if not checkpoints:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint to select from")
+    root = run_dir.parent / "selection"
+    scores = {}
+    for checkpoint in checkpoints:
+        reports = evaluate_run(run_dir, tasks, episodes, seed, workers, checkpoint=checkpoint,
+                               out=root / checkpoint.name)
+        scores[checkpoint.name] = sum(r["successes"] / r["episodes"] for r in reports.values()) / len(tasks)
+    best = max(checkpoints, key=lambda c: (scores[c.name], c.name))
+    write_json_atomic(root / SELECTION_FILE, {"seed": seed, "episodes": episodes, "mean_success": scores,
+                                              "selected": best.name})
+    return best
+
+
+def heldout_run(run_dir: Path, tasks: list[str], data: Path, checkpoint: Path | None = None) -> dict[str, dict]:
+    """Teacher-forced keystep errors (``sugar-bc heldout``) of a run's ``checkpoint`` (default: its latest) on the
+    held-out demos in ``data``, per task (``<run>/../heldout/<task>.json``), computed where missing or made on
+    another checkpoint step."""
     from sugar_policy.bc.heldout import keystep_errors, write_report
 
     out = run_dir.parent / "heldout"
-    policy = SugarPolicy.from_pretrained(run_dir, "cpu")
+    policy = SugarPolicy.from_pretrained(checkpoint or run_dir, "cpu")
     reports = {}
     for task in tasks:
         path = out / f"{task}.json"

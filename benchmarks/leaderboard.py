@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, train_runs
+from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, select_checkpoint, train_runs
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, recipe_config
@@ -68,6 +68,14 @@ class LeaderboardConfig:
     """Evaluation episodes per task (``--quick``: 10)."""
     eval_seed: int = 200
     """Seed of the first evaluation episode (the protocol's test scenes)."""
+    select_checkpoints: int = 0
+    """Checkpoint selection as the protocol does: each run's last N checkpoints are scored on validation episodes
+    and the best is tested (0: the last checkpoint is tested). Off by default: on 2 cores each candidate costs
+    about as much as a tenth of the test episodes."""
+    select_seed: int = 100
+    """Seed of the first validation episode (the protocol's: 100)."""
+    select_episodes: int = 20
+    """Validation episodes per task and candidate (the protocol's: 20)."""
     heldout_demos: int = 20
     """Held-out demos per task for every run's teacher-forced keystep errors (``sugar-bc heldout``; 0: none)."""
     heldout_seed: int = 1000
@@ -89,10 +97,18 @@ class LeaderboardConfig:
     def __post_init__(self) -> None:
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
-        for name in ("demos", "episodes", "workers", "parallel"):
+        for name in ("demos", "episodes", "workers", "parallel", "select_episodes"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if isinstance(self.select_checkpoints, bool) or not isinstance(self.select_checkpoints, int) \
+                or self.select_checkpoints < 0:
+            raise ValueError(f"select_checkpoints must be an int >= 0, got {self.select_checkpoints!r}")
+        validation = range(self.select_seed, self.select_seed + self.select_episodes)
+        test = range(self.eval_seed, self.eval_seed + self.episodes)
+        if self.select_checkpoints and (validation.start < test.stop and test.start < validation.stop):
+            raise ValueError(f"validation episodes {validation.start}-{validation.stop - 1} overlap the test "
+                             f"episodes {test.start}-{test.stop - 1}; choose another --select-seed")
         if isinstance(self.heldout_demos, bool) or not isinstance(self.heldout_demos, int) or self.heldout_demos < 0:
             raise ValueError(f"heldout_demos must be an int >= 0, got {self.heldout_demos!r}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
@@ -291,10 +307,15 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
         reports = train_runs(configs, config.threads_per_run())
         for (name, _, seed), root, report in zip(batch, roots, reports, strict=True):
             start = time.perf_counter()
-            evaluations = evaluate_run(root / "run", list(tasks), episodes, config.eval_seed, config.workers)
+            checkpoint = (select_checkpoint(root / "run", list(tasks), config.select_checkpoints,
+                                            config.select_episodes, config.select_seed, config.workers)
+                          if config.select_checkpoints else None)
+            evaluations = evaluate_run(root / "run", list(tasks), episodes, config.eval_seed, config.workers,
+                                       checkpoint=checkpoint)
             timings[f"{name}/seed_{seed}"] = {**report, "eval_minutes": (time.perf_counter() - start) / 60}
             saved = json.loads((root / "run" / "config.json").read_text())["train"]
-            heldout = heldout_run(root / "run", list(tasks), out / "heldout_demos") if config.heldout_demos else {}
+            heldout = (heldout_run(root / "run", list(tasks), out / "heldout_demos", checkpoint)
+                       if config.heldout_demos else {})
             for task in tasks:
                 result = evaluations[task]
                 successes[(name, seed, task)] = np.array([r["success"] for r in result["results"]], float)

@@ -73,3 +73,25 @@ def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_
     assert LeaderboardConfig(parallel=2).threads_per_run() >= 1
     with pytest.raises(ValueError, match="parallel"):
         LeaderboardConfig(parallel=0)
+
+
+def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes(tmp_path):
+    from dataclasses import replace
+
+    from benchmarks.bc_runs import SELECTION_FILE, ensure_demos, select_checkpoint, train_run
+    from sugar_policy.bc.train import recipe_config
+
+    task = TASKS[:1]
+    ensure_demos(task, 1, tmp_path / "demos", 0)
+    config = recipe_config("multitask-cpu", tasks=task, out=str(tmp_path / "run" / "run"), data=str(tmp_path / "demos"),
+                           demos=1)
+    train_run(replace(config, trainer=replace(config.trainer, steps=3, save_every=1)))
+    best = select_checkpoint(tmp_path / "run" / "run", list(task), 2, episodes=2, seed=100)
+    selection = json.loads((tmp_path / "run" / "selection" / SELECTION_FILE).read_text())
+    assert sorted(selection["mean_success"]) == ["step_0000002", "step_0000003"]
+    assert selection["selected"] == best.name and selection["mean_success"][best.name] == max(
+        selection["mean_success"].values())
+    report = json.loads((tmp_path / "run" / "selection" / best.name / f"{task[0]}.json").read_text())
+    assert report["seeds"] == [100, 101] and report["checkpoint"] == str(best)
+    with pytest.raises(ValueError, match="overlap"):
+        LeaderboardConfig(select_checkpoints=2, select_seed=190, select_episodes=20)
