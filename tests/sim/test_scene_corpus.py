@@ -213,3 +213,15 @@ def test_views_re_render_a_sample_from_its_stored_poses(reference):
         colours = np.round(sample["points"][:, 3:6] * 255).astype(np.uint8)
         found = np.mean([tuple(c) in pixels for c in colours])
         assert found > 0.95, found
+
+
+def test_image_teacher_command_embeds_every_sample(reference, tmp_path):
+    from sugar_policy.cli import main
+    from sugar_policy.pretrain.image_teacher import load_image_features
+    from tests.unit.test_image_teacher import FEATURES, save_tiny_clip
+
+    clip = save_tiny_clip(tmp_path / "clip")
+    assert main(["image-teacher", "--data", str(reference), "--clip", str(clip), "--image-size", "32"]) == 0
+    features = load_image_features(reference, clip, COUNT)
+    assert features.shape == (COUNT, FEATURES) and np.isfinite(features).all()
+    assert len({tuple(np.round(row, 3)) for row in features}) == COUNT  # every scene looks different
