@@ -68,3 +68,13 @@ def test_task_chunks_keep_a_task_together_and_every_worker_busy():
     assert [len(c) for c in task_chunks(jobs, 1)] == [6, 6, 6]
     costly_first = task_chunks(jobs, 1, {"a": 1.0, "b": 5.0, "c": 2.0})
     assert [chunk[0][0] for chunk in costly_first] == ["b", "c", "a"]
+
+
+@pytest.mark.parametrize("bad_first", [True, False])
+def test_a_failing_episode_stops_the_evaluation_with_its_error_whichever_process_runs_it(tmp_path, bad_first):
+    tasks = ["SugarReachTarget-v0"]
+    policy = SugarPolicy(PRESETS["cpu"], TextConfig(), EnvOptions(), tuple(tasks)).eval()
+    policy = SugarPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
+    order = ["SugarNoSuchTask-v0", *tasks] if bad_first else [*tasks, "SugarNoSuchTask-v0"]
+    with pytest.raises(Exception, match="NoSuchTask"):
+        evaluate_tasks(policy, order, 2, 200, {task: [0] for task in order}, workers=2)
