@@ -129,8 +129,10 @@ def command(root, grasp_cache):
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGKILL])
 def test_an_interrupted_or_killed_run_resumes_to_the_same_corpus(reference, tmp_path, grasp_cache, stop):
+    # at the lowest priority: on a loaded machine (seen with two trainings beside the suite) the run otherwise
+    # finished its last shard before this process, polling, saw the first one
     process = subprocess.Popen(command(tmp_path, grasp_cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=lambda: os.nice(19))
     deadline = time.monotonic() + 120
     while not shard_path(tmp_path, 0).exists():
         assert process.poll() is None, process.communicate()
