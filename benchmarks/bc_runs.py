@@ -16,7 +16,7 @@ from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.bc.evaluate import evaluate_tasks
 from sugar_policy.bc.train import TrainConfig, load_run_config, train, with_init_lr
 from sugar_policy.model.policy import SugarPolicy
-from sugar_policy.model.pretrained import RunLayout
+from sugar_policy.model.pretrained import RunLayout, resolve_policy_dir
 
 TRAIN_REPORT = "train_report.json"
 
@@ -89,17 +89,18 @@ def evaluate_run(run_dir: Path, tasks: list[str], episodes: int, seed: int, work
     """Per-task evaluation reports of a run's ``checkpoint`` (default: its latest) in ``out`` (default
     ``<run>/../eval/<task>.json``), computed where missing or made on other episodes or another checkpoint."""
     out = run_dir.parent / "eval" if out is None else out
-    policy = SugarPolicy.from_pretrained(checkpoint or run_dir, "cpu")
+    directory = resolve_policy_dir(checkpoint or run_dir)  # what a report names, without loading the weights
     wanted = list(range(seed, seed + episodes))
     reports, missing = {}, []
     for task in tasks:
         path = out / f"{task}.json"
         report = json.loads(path.read_text()) if path.exists() else None
-        if report is not None and report["seeds"] == wanted and report["checkpoint"] == str(policy.source):
+        if report is not None and report["seeds"] == wanted and report["checkpoint"] == str(directory):
             reports[task] = report
         else:
             missing.append(task)
     if missing:
+        policy = SugarPolicy.from_pretrained(directory, "cpu")
         for report in evaluate_tasks(policy, missing, episodes, seed, {task: [0] for task in missing}, out=out,
                                      commit=git_commit(), workers=workers):
             reports[report["task"]] = report
@@ -132,16 +133,18 @@ def select_checkpoint(run_dir: Path, tasks: list[str], candidates: int, episodes
 def heldout_run(run_dir: Path, tasks: list[str], data: Path, checkpoint: Path | None = None) -> dict[str, dict]:
     """Teacher-forced keystep errors (``sugar-bc heldout``) of a run's ``checkpoint`` (default: its latest) on the
     held-out demos in ``data``, per task (``<run>/../heldout/<task>.json``), computed where missing or made on
-    another checkpoint step."""
+    another checkpoint or other demos."""
     from sugar_policy.bc.heldout import keystep_errors, write_report
 
     out = run_dir.parent / "heldout"
-    policy = SugarPolicy.from_pretrained(checkpoint or run_dir, "cpu")
+    directory = resolve_policy_dir(checkpoint or run_dir)
+    policy = None
     reports = {}
     for task in tasks:
         path = out / f"{task}.json"
         report = json.loads(path.read_text()) if path.exists() else None
-        if report is None or report["step"] != policy.step or report["data"] != str(data):
+        if report is None or report["checkpoint"] != str(directory) or report["data"] != str(data):
+            policy = policy or SugarPolicy.from_pretrained(directory, "cpu")
             report = keystep_errors(policy, data, task)
             write_report(report, out)
         reports[task] = report

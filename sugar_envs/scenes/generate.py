@@ -315,6 +315,15 @@ def pose_vector(matrix: np.ndarray) -> list[float]:
     return [float(v) for v in (*matrix[:3, 3], *mat2quat(matrix[:3, :3]))]
 
 
+def pose_matrix(vector: list[float]) -> np.ndarray:
+    """The (4, 4) pose of ``pose_vector``'s x y z qw qx qy qz (a stored object pose)."""
+    from transforms3d.quaternions import quat2mat
+
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[:3, 3] = quat2mat(np.asarray(vector[3:7], float)), vector[:3]
+    return matrix
+
+
 def transformed_mesh(obj: CatalogueObject, matrix: np.ndarray):
     mesh = object_mesh(obj).copy()
     mesh.apply_transform(matrix)

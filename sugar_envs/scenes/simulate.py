@@ -203,10 +203,12 @@ def camera_points(camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     local = position[..., :3][valid].astype(np.float32) / 1000.0
     model = camera.get_model_matrix()
     world = local @ model[:3, :3].T + model[:3, 3]
-    rgb = colour[..., :3][valid]
-    if rgb.dtype != np.uint8:
-        rgb = np.clip(rgb * 255 + 0.5, 0, 255).astype(np.uint8)
-    return world.astype(np.float32), rgb, position[..., 3][valid].astype(np.int32)
+    return world.astype(np.float32), as_uint8(colour[..., :3][valid]), position[..., 3][valid].astype(np.int32)
+
+
+def as_uint8(colour: np.ndarray) -> np.ndarray:
+    """Colour as uint8 (the picture format is r8g8b8a8unorm; a float picture is rounded from [0, 1])."""
+    return colour if colour.dtype == np.uint8 else np.clip(colour * 255 + 0.5, 0, 255).astype(np.uint8)
 
 
 def configure_physics() -> None:
@@ -328,10 +330,7 @@ class RenderStage:
         pictures = []
         for camera in self._pose(objects, poses, camera_poses):
             camera.take_picture()
-            colour = camera.get_picture("Color")[..., :3]
-            if colour.dtype != np.uint8:
-                colour = np.clip(colour * 255 + 0.5, 0, 255).astype(np.uint8)
-            pictures.append(colour)
+            pictures.append(as_uint8(camera.get_picture("Color")[..., :3]))
         return np.stack(pictures)
 
     def render(self, objects: list[CatalogueObject], poses: list[np.ndarray],

@@ -8,19 +8,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from transforms3d.quaternions import quat2mat
 
 from sugar_envs.scenes.catalogue import load_catalogue
+from sugar_envs.scenes.generate import pose_matrix
 from sugar_envs.scenes.shards import CorpusError, read_corpus_info, read_samples
-
-
-def pose_matrix(pose: list[float]) -> np.ndarray:
-    """4x4 world pose of a stored object pose (x y z qw qx qy qz)."""
-    matrix = np.eye(4)
-    matrix[:3, :3] = quat2mat(np.asarray(pose[3:7], float))
-    matrix[:3, 3] = pose[:3]
-    return matrix
-
 
 # columns: OpenGL's camera axes (x right, y up, z backward) in SAPIEN's camera frame (x forward, y left, z up)
 OPENGL_IN_SAPIEN = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -41,7 +32,7 @@ def sample_views(root: Path | str, image_size: int, start: int = 0) -> Iterator[
     if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 8:
         raise ValueError(f"image_size must be an int >= 8, got {image_size!r}")
     info = read_corpus_info(Path(root))
-    objects = {obj.key: obj for obj in load_catalogue(info["options"]["catalogue"]).objects}
+    objects = load_catalogue(info["options"]["catalogue"]).by_key()
     stage = RenderStage(image_size)
     for sample in read_samples(root):
         if sample["index"] < start:

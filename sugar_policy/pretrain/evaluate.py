@@ -158,19 +158,11 @@ def predicted_grasps(model, sample: dict, grouping: GroupingSpec, count: int, de
     return poses
 
 
-def object_pose(vector: list[float]) -> np.ndarray:
-    from transforms3d.quaternions import quat2mat
-
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = quat2mat(vector[3:]), vector[:3]
-    return pose
-
-
 def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config: PretrainEvalConfig,
                      device) -> dict:
     """Lift rates of the predicted grasps and of random antipodal library grasps on held-out single objects."""
     from sugar_envs.scenes.catalogue import load_catalogue
-    from sugar_envs.scenes.generate import library_seed, object_mesh
+    from sugar_envs.scenes.generate import library_seed, object_mesh, pose_matrix
     from sugar_envs.scenes.grasp_check import lift_trial
     from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, grasp_library
 
@@ -183,7 +175,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
         sample = single.sample(i)
         described = sample["objects"][0]
         obj = catalogue[described["key"]]
-        to_object = np.linalg.inv(object_pose(described["pose"]))
+        to_object = np.linalg.inv(pose_matrix(described["pose"]))
         with torch.no_grad():
             world = predicted_grasps(model, sample, grouping, count, device)
         library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key))
