@@ -90,16 +90,30 @@ def teacher_id(directory: str | Path) -> str:
     return digest.hexdigest()[:12]
 
 
+def load_vision_tower(directory: Path):
+    """A ``CLIPVisionModelWithProjection`` from a directory holding one, or the vision half of a full ``CLIPModel``
+    (which does not load into the vision class directly)."""
+    from transformers import CLIPModel, CLIPVisionModelWithProjection
+
+    if json.loads((directory / "config.json").read_text()).get("model_type") != "clip":
+        return CLIPVisionModelWithProjection.from_pretrained(str(directory), local_files_only=True)
+    full = CLIPModel.from_pretrained(str(directory), local_files_only=True)
+    config = full.config.vision_config
+    config.projection_dim = full.config.projection_dim
+    tower = CLIPVisionModelWithProjection(config)
+    tower.vision_model.load_state_dict(full.vision_model.state_dict())
+    tower.visual_projection.load_state_dict(full.visual_projection.state_dict())
+    return tower
+
+
 class CLIPImageEncoder:
     """A frozen CLIP vision tower with its projection: ``embed`` maps pictures to normalised embeddings."""
 
     def __init__(self, directory: str | Path, device: str = "cpu"):
-        from transformers import CLIPVisionModelWithProjection
-
         self.directory, self.id = Path(directory), teacher_id(directory)
         try:
-            self.model = CLIPVisionModelWithProjection.from_pretrained(str(directory), local_files_only=True)
-        except (OSError, ValueError) as error:
+            self.model = load_vision_tower(self.directory)
+        except (OSError, ValueError, RuntimeError) as error:
             raise ImageTeacherError(f"{directory}: not a loadable CLIP vision model ({error})") from None
         self.model.eval().to(device)
         self.device = device

@@ -71,6 +71,22 @@ def test_the_encoder_gives_unit_embeddings_and_the_directory_an_id(clip, tmp_pat
         CLIPImageEncoder(tmp_path / "missing-weights")
 
 
+def test_a_full_clip_model_directory_gives_its_vision_half(tmp_path):
+    from transformers import CLIPConfig, CLIPModel
+
+    torch.manual_seed(0)
+    layers = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)
+    full = CLIPModel(CLIPConfig(text_config=layers, vision_config={**layers, "image_size": 32, "patch_size": 8},
+                                projection_dim=FEATURES)).eval()
+    full.save_pretrained(tmp_path / "full")
+    encoder = CLIPImageEncoder(tmp_path / "full")
+    pictures = np.random.default_rng(1).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    x = (torch.from_numpy(pictures).permute(0, 3, 1, 2).float() / 255 - encoder.mean) / encoder.std
+    with torch.no_grad():
+        expected = full.visual_projection(full.vision_model(pixel_values=x).pooler_output)
+    torch.testing.assert_close(encoder.embed(pictures), torch.nn.functional.normalize(expected, dim=-1))
+
+
 def test_features_resume_after_an_interruption_and_equal_an_uninterrupted_run(clip, tmp_path, monkeypatch):
     monkeypatch.setattr(image_teacher, "PART_SIZE", 2)
     root = write_pretrain_corpus(tmp_path / "corpus", single=5, multi=2, val=1)
