@@ -97,20 +97,16 @@ class LeaderboardConfig:
     def __post_init__(self) -> None:
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
-        for name in ("demos", "episodes", "workers", "parallel", "select_episodes"):
+        for name, low in (("demos", 1), ("episodes", 1), ("workers", 1), ("parallel", 1), ("select_episodes", 1),
+                          ("select_checkpoints", 0), ("heldout_demos", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if isinstance(self.select_checkpoints, bool) or not isinstance(self.select_checkpoints, int) \
-                or self.select_checkpoints < 0:
-            raise ValueError(f"select_checkpoints must be an int >= 0, got {self.select_checkpoints!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
         validation = range(self.select_seed, self.select_seed + self.select_episodes)
         test = range(self.eval_seed, self.eval_seed + self.episodes)
         if self.select_checkpoints and (validation.start < test.stop and test.start < validation.stop):
             raise ValueError(f"validation episodes {validation.start}-{validation.stop - 1} overlap the test "
                              f"episodes {test.start}-{test.stop - 1}; choose another --select-seed")
-        if isinstance(self.heldout_demos, bool) or not isinstance(self.heldout_demos, int) or self.heldout_demos < 0:
-            raise ValueError(f"heldout_demos must be an int >= 0, got {self.heldout_demos!r}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
         names = [name for name, _ in self.arms()]
@@ -154,10 +150,9 @@ def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | No
     base = recipe_config(config.recipe, **overrides)
     trainer = base.trainer
     changes = {"seed": seed}
-    if config.quick:
-        changes["minutes"] = QUICK_MINUTES
-    if changes.get("minutes", trainer.minutes) is not None:
-        changes["minutes"] = changes.get("minutes", trainer.minutes) * config.parallel
+    minutes = QUICK_MINUTES if config.quick else trainer.minutes
+    if minutes is not None:  # each of the parallel runs gets 1/parallel of the machine
+        changes["minutes"] = minutes * config.parallel
     for name in ("steps", "minutes", "batch_size"):
         if getattr(config, name) is not None:
             changes[name] = getattr(config, name)
