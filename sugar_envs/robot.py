@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import sapien
-from mani_skill import PACKAGE_ASSET_DIR
+from mani_skill import PACKAGE_ASSET_DIR, format_path
 from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
 
 from sugar_envs.cache import cache_dir
 from sugar_envs.cameras import WRIST_CAMERA_UID
@@ -108,7 +109,39 @@ def lowpoly_panda_urdf(root: Path | None = None) -> Path:
     return urdf
 
 
+_PARSED_ROBOTS: dict[tuple, object] = {}
+"""Parsed robot descriptions (ManiSkill articulation builders) per URDF and loader setting, for this process."""
+
+
 class _SugarPandaBase(PandaWristCam):
+    def _load_articulation(self, initial_pose=None):
+        """ManiSkill's robot loading with the parsed URDF kept for the process: the env rebuilds its scene at every
+        reset after an episode (``KeystepEnv.reset``), and parsing the URDF again was ~14 of ~37 ms of a rebuild.
+        A builder holds only descriptions (links, joints, shape files, materials); every ``build`` makes new
+        entities in the builder's current scene, so a rebuilt scene gets the same robot as a fresh one."""
+        if self.build_separate or self.mjcf_path is not None or self.urdf_path is None:
+            super()._load_articulation(initial_pose)
+            return
+        key = (str(self.urdf_path), self.uid, self._agent_idx, self.fix_root_link, self.load_multiple_collisions,
+               self.disable_self_collisions, repr(self.urdf_config))
+        builder = _PARSED_ROBOTS.get(key)
+        if builder is None:
+            loader = self.scene.create_urdf_loader()
+            loader.name = self.uid if self._agent_idx is None else f"{self.uid}-agent-{self._agent_idx}"
+            loader.fix_root_link = self.fix_root_link
+            loader.load_multiple_collisions_from_file = self.load_multiple_collisions
+            loader.disable_self_collisions = self.disable_self_collisions
+            if self.urdf_config is not None:
+                urdf_config = sapien_utils.parse_urdf_config(self.urdf_config)
+                sapien_utils.check_urdf_config(urdf_config)
+                sapien_utils.apply_urdf_config(loader, urdf_config)
+            builder = _PARSED_ROBOTS[key] = loader.parse(format_path(str(self.urdf_path)))["articulation_builders"][0]
+        builder.scene = self.scene
+        builder.scene_idxs = None  # every sub-scene of the new scene
+        builder.initial_pose = initial_pose
+        self.robot = builder.build()
+        self.robot_link_names = [link.name for link in self.robot.get_links()]
+
     @property
     def _sensor_configs(self):
         # the wrist camera; its resolution is overridden by the env's observation config

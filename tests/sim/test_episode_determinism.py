@@ -57,3 +57,22 @@ def test_an_episode_depends_only_on_its_seed(task_id):
     assert len(alone) >= 2, f"{task_id}: the expert took no keystep"
     assert_identical(alone, after_another, f"{task_id}: seed {EPISODE_B} after seed {EPISODE_A}")
     assert_identical(alone, once_more, f"{task_id}: seed {EPISODE_B} run twice")
+
+
+def test_a_rebuilt_scene_reuses_the_parsed_robot(monkeypatch):
+    """Rebuilding the scene at reset does not parse the robot's URDF again (~14 ms of a rebuild): the process keeps
+    the parsed description, and the test above shows the rebuilt robot behaves as a fresh one."""
+    from mani_skill.utils.building.urdf_loader import URDFLoader
+
+    parsed = []
+    parse = URDFLoader.parse
+    monkeypatch.setattr(URDFLoader, "parse", lambda self, *args, **kwargs: parsed.append(args[0])
+                        or parse(self, *args, **kwargs))
+    env = gymnasium.make("SugarReachTarget-v0")
+    for seed in range(3):
+        env.reset(seed=seed)
+        env.step(env.unwrapped.expert_keysteps()[0])
+    rebuilds = env.unwrapped._task._clears
+    env.close()
+    assert rebuilds >= 3, "the scene was not rebuilt at every reset after an episode"
+    assert len(parsed) <= 1, f"the robot URDF was parsed {len(parsed)} times for {rebuilds} builds"
