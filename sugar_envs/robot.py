@@ -10,11 +10,13 @@ from __future__ import annotations
 import re
 import shutil
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import sapien
 from mani_skill import PACKAGE_ASSET_DIR, format_path
+from mani_skill.agents.controllers import deepcopy_dict
 from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 from mani_skill.sensors.camera import CameraConfig
@@ -111,9 +113,34 @@ def lowpoly_panda_urdf(root: Path | None = None) -> Path:
 
 _PARSED_ROBOTS: dict[tuple, object] = {}
 """Parsed robot descriptions (ManiSkill articulation builders) per URDF and loader setting, for this process."""
+_CONTROLLER_CONFIGS: dict[type, dict] = {}
+"""Every control mode's config per robot class, as ManiSkill's Panda makes them, never handed out."""
+
+
+class _ControllerConfigs(Mapping):
+    """A robot's control-mode configs, each deep-copied only when asked for: ManiSkill mutates the config it builds a
+    controller from, and its Panda deep-copies all of its modes on every access (twice per scene build)."""
+
+    def __init__(self, pristine: dict):
+        self._pristine = pristine
+
+    def __getitem__(self, mode: str):
+        return deepcopy_dict({mode: self._pristine[mode]})[mode]
+
+    def __iter__(self):
+        return iter(self._pristine)
+
+    def __len__(self) -> int:
+        return len(self._pristine)
 
 
 class _SugarPandaBase(PandaWristCam):
+    @property
+    def _controller_configs(self):
+        if type(self) not in _CONTROLLER_CONFIGS:
+            _CONTROLLER_CONFIGS[type(self)] = super()._controller_configs
+        return _ControllerConfigs(_CONTROLLER_CONFIGS[type(self)])
+
     def _load_articulation(self, initial_pose=None):
         """ManiSkill's robot loading with the parsed URDF kept for the process: the env rebuilds its scene at every
         reset after an episode (``KeystepEnv.reset``), and parsing the URDF again was ~14 of ~37 ms of a rebuild.

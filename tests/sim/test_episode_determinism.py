@@ -76,3 +76,20 @@ def test_a_rebuilt_scene_reuses_the_parsed_robot(monkeypatch):
     env.close()
     assert rebuilds >= 3, "the scene was not rebuilt at every reset after an episode"
     assert len(parsed) <= 1, f"the robot URDF was parsed {len(parsed)} times for {rebuilds} builds"
+
+
+def test_each_controller_config_is_a_fresh_copy():
+    """The robot's control-mode configs are built once per process, and each access hands out a copy: ManiSkill
+    mutates the config it builds a controller from."""
+    env = gymnasium.make("SugarReachTarget-v0")
+    env.reset(seed=0)
+    agent = env.unwrapped._task.agent
+    configs = agent._controller_configs
+    assert "pd_joint_pos" in list(configs) and len(configs) == len(agent.supported_control_modes)
+    first = configs["pd_joint_pos"]
+    first["gripper"] = None
+    first["arm"].joint_names.append("not a joint")
+    second = agent._controller_configs["pd_joint_pos"]
+    env.close()
+    assert second is not first and "not a joint" not in second["arm"].joint_names
+    assert second["gripper"] is not None
