@@ -206,12 +206,14 @@ def refuse_shared_seeds(tasks: tuple[str, ...], train: Path, heldout: Path) -> N
 
 
 def keystep_summary(report: dict | None) -> dict:
-    """A run's held-out errors on one task: per-keystep median position error (cm) and the share of keysteps whose
-    median lies below 2 cm (empty without held-out demos)."""
+    """A run's held-out errors on one task: per-keystep median position (cm) and rotation (degrees) errors, and the
+    share of keysteps whose median position error lies below 2 cm (empty without held-out demos)."""
     if report is None:
         return {}
     positions = [row["position_median_cm"] for row in report["keysteps"]]
-    return {"heldout_position_cm": positions, "heldout_keysteps_below_2cm": float(np.mean(np.array(positions) < 2))}
+    return {"heldout_position_cm": positions, "heldout_rotation_deg": [row["rotation_median_deg"]
+                                                                       for row in report["keysteps"]],
+            "heldout_keysteps_below_2cm": float(np.mean(np.array(positions) < 2))}
 
 
 def short(task: str) -> str:
@@ -235,16 +237,19 @@ def markdown(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: t
         mean = diff["mean"]
         lines.append(f"| {arm} − scratch (95% CI) | {mean[0]:+.1f} [{mean[1]:+.1f}, {mean[2]:+.1f}] | "
                      + " | ".join(cells) + " |")
-    if rows and "heldout_position_cm" in rows[0]:
-        error = {(r["arm"], r["seed"], r["task"]): float(np.mean(r["heldout_position_cm"])) for r in rows}
-        lines += ["", "Held-out position error: mean over a task's keysteps of the per-keystep median (cm, teacher-"
-                  "forced on the held-out demos, `sugar-bc heldout`), mean ± std over seeds", "", header,
+    for key, title, digits in (("heldout_position_cm", "Held-out position error (cm)", 2),
+                               ("heldout_rotation_deg", "Held-out rotation error (degrees)", 1)):
+        if not rows or key not in rows[0]:
+            continue
+        error = {(r["arm"], r["seed"], r["task"]): float(np.mean(r[key])) for r in rows}
+        lines += ["", f"{title}: mean over a task's keysteps of the per-keystep median (teacher-forced on the "
+                  "held-out demos, `sugar-bc heldout`), mean ± std over seeds", "", header,
                   "|---|---|" + "---|" * len(tasks)]
         for arm in arms:
             per_task = [[error[(arm, s, t)] for s in seeds] for t in tasks]
             means = [float(np.mean([error[(arm, s, t)] for t in tasks])) for s in seeds]
-            lines.append(f"| {arm} | {np.mean(means):.2f} ± {np.std(means):.2f} | "
-                         + " | ".join(f"{np.mean(v):.2f} ± {np.std(v):.2f}" for v in per_task) + " |")
+            lines.append(f"| {arm} | {np.mean(means):.{digits}f} ± {np.std(means):.{digits}f} | "
+                         + " | ".join(f"{np.mean(v):.{digits}f} ± {np.std(v):.{digits}f}" for v in per_task) + " |")
     lines += ["", "For reference only, another benchmark: ten-task means published in the SUGAR paper (Table 4) on "
               "RLBench's scenes with 100 demos per task; not comparable to the rows above.", "",
               "| method (RLBench, 100 demos) | mean |", "|---|---|"]

@@ -29,6 +29,8 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
                                                                 for t in TASKS}
     for row in results["runs"]:
         assert len(row["heldout_position_cm"]) >= 1 and 0 <= row["heldout_keysteps_below_2cm"] <= 1
+        assert len(row["heldout_rotation_deg"]) == len(row["heldout_position_cm"])
+        assert all(0 <= angle <= 180 for angle in row["heldout_rotation_deg"])
         assert row["episodes"] == 2 and 0 <= row["ci95"][0] <= row["ci95"][1] <= 1 and row["recipe"]["recipe"]
     pretrained = json.loads((board / "runs" / "pretrained" / "seed_0" / "run" / "config.json").read_text())["train"]
     scratch = json.loads((board / "runs" / "scratch" / "seed_0" / "run" / "config.json").read_text())["train"]
@@ -36,7 +38,7 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
     assert (board / "runs" / "pretrained" / "seed_0" / "run" / "init_report.json").exists()
     table = (board / "leaderboard.md").read_text()
     assert "pretrained − scratch" in table and "ReachTarget" in table and "RLBench" in table
-    assert "Held-out position error" in table
+    assert "Held-out position error" in table and "Held-out rotation error" in table
     assert (board / "leaderboard.png").stat().st_size > 1000
     assert json.loads((board / "results.json").read_text())["differences"]["pretrained"]["mean"]
     report = (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text()
