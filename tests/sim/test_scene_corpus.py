@@ -121,19 +121,18 @@ def test_one_and_two_workers_give_the_same_corpus(reference, tmp_path, grasp_cac
     same_samples(reference, tmp_path)
 
 
-def command(root, grasp_cache, shard_size=SHARD_SIZE):
+def command(root, grasp_cache):
     return [sys.executable, "-m", "sugar_policy.cli", "scenes", "--out", str(root), "--count", str(COUNT),
-            "--shard-size", str(shard_size), "--seed", "3", "--catalogue", "primitives", "--grasp-library-size",
+            "--shard-size", str(SHARD_SIZE), "--seed", "3", "--catalogue", "primitives", "--grasp-library-size",
             "40", "--max-objects", "6", "--grasp-cache", str(grasp_cache)]
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGKILL])
 def test_an_interrupted_or_killed_run_resumes_to_the_same_corpus(reference, tmp_path, grasp_cache, stop):
-    # one sample per shard and the run at the lowest priority: on a loaded machine (seen with two trainings beside
-    # the suite) the run otherwise finished its last shard before this process, polling, saw the first one
-    process = subprocess.Popen(command(tmp_path, grasp_cache, shard_size=1), stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                               preexec_fn=lambda: os.nice(19))
+    # at the lowest priority: on a loaded machine (seen with two trainings beside the suite) the run otherwise
+    # finished its last shard before this process, polling, saw the first one
+    process = subprocess.Popen(command(tmp_path, grasp_cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=lambda: os.nice(19))
     deadline = time.monotonic() + 120
     while not shard_path(tmp_path, 0).exists():
         assert process.poll() is None, process.communicate()
@@ -141,12 +140,12 @@ def test_an_interrupted_or_killed_run_resumes_to_the_same_corpus(reference, tmp_
         time.sleep(0.02)
     process.send_signal(stop)
     process.communicate(timeout=60)
-    finished = [k for k in range(COUNT) if shard_path(tmp_path, k).exists()]
-    assert len(finished) < COUNT, "the run finished before it was stopped"
+    finished = [k for k in range(COUNT // SHARD_SIZE) if shard_path(tmp_path, k).exists()]
+    assert len(finished) < COUNT // SHARD_SIZE, "the run finished before it was stopped"
     if stop == signal.SIGINT:
         assert process.returncode == 130
     assert not list((tmp_path / "shards").glob(".*.tmp-*")) or stop == signal.SIGKILL
-    subprocess.run(command(tmp_path, grasp_cache, shard_size=1), check=True, capture_output=True, timeout=300)
+    subprocess.run(command(tmp_path, grasp_cache), check=True, capture_output=True, timeout=300)
     same_samples(reference, tmp_path)
 
 
