@@ -167,6 +167,7 @@ class _SugarPandaBase(PandaWristCam):
         builder.scene_idxs = None  # every sub-scene of the new scene
         builder.initial_pose = initial_pose
         self.robot = builder.build()
+        builder.scene = None  # the kept builder must not keep a closed env's scene (and its renderer) alive
         self.robot_link_names = [link.name for link in self.robot.get_links()]
 
     @property
