@@ -211,8 +211,8 @@ def keystep_summary(report: dict | None) -> dict:
     if report is None:
         return {}
     positions = [row["position_median_cm"] for row in report["keysteps"]]
-    return {"heldout_position_cm": positions, "heldout_rotation_deg": [row["rotation_median_deg"]
-                                                                       for row in report["keysteps"]],
+    rotations = [row["rotation_median_deg"] for row in report["keysteps"]]
+    return {"heldout_position_cm": positions, "heldout_rotation_deg": rotations,
             "heldout_keysteps_below_2cm": float(np.mean(np.array(positions) < 2))}
 
 
