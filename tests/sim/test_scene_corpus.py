@@ -127,21 +127,44 @@ def command(root, grasp_cache):
             "40", "--max-objects", "6", "--grasp-cache", str(grasp_cache)]
 
 
+# The CLI, with the sample after the first shard's first one pausing the process (SIGSTOP), so the test stops it
+# at a known point: shard 0 written, shard 1 half made. Polling for a shard instead raced the generator.
+PAUSED_RUN = f"""
+import os, signal, sys
+import sugar_envs.scenes.corpus as corpus
+from sugar_policy.cli import main
+make_sample = corpus.make_sample
+def paused(options, seed, index, **kwargs):
+    if index == {SHARD_SIZE + 1}:
+        os.kill(os.getpid(), signal.SIGSTOP)
+    return make_sample(options, seed, index, **kwargs)
+corpus.make_sample = paused
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def wait_until_paused(process: subprocess.Popen, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        pid, status = os.waitpid(process.pid, os.WUNTRACED | os.WNOHANG)
+        if pid:
+            assert os.WIFSTOPPED(status), f"the run ended before its pause: {process.stderr.read()!r}"
+            return
+        time.sleep(0.02)
+    raise AssertionError("the run did not reach its pause in time")
+
+
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGKILL])
 def test_an_interrupted_or_killed_run_resumes_to_the_same_corpus(reference, tmp_path, grasp_cache, stop):
-    # at the lowest priority: on a loaded machine (seen with two trainings beside the suite) the run otherwise
-    # finished its last shard before this process, polling, saw the first one
-    process = subprocess.Popen(command(tmp_path, grasp_cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=lambda: os.nice(19))
-    deadline = time.monotonic() + 120
-    while not shard_path(tmp_path, 0).exists():
-        assert process.poll() is None, process.communicate()
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
+    process = subprocess.Popen([sys.executable, "-c", PAUSED_RUN, *command(tmp_path, grasp_cache)[3:]],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    wait_until_paused(process, 120)
     process.send_signal(stop)
+    os.kill(process.pid, signal.SIGCONT)  # a pending SIGINT is handled once the process runs again
     process.communicate(timeout=60)
     finished = [k for k in range(COUNT // SHARD_SIZE) if shard_path(tmp_path, k).exists()]
-    assert len(finished) < COUNT // SHARD_SIZE, "the run finished before it was stopped"
+    assert finished == [0]
     if stop == signal.SIGINT:
         assert process.returncode == 130
     assert not list((tmp_path / "shards").glob(".*.tmp-*")) or stop == signal.SIGKILL
