@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, select_checkpoint, train_runs
+from benchmarks.bc_runs import TRAIN_REPORT, ensure_demos, evaluate_run, heldout_run, select_checkpoint, train_runs
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, recipe_config
@@ -139,9 +139,12 @@ class LeaderboardConfig:
     def episode_count(self) -> int:
         return min(self.episodes, 10) if self.quick else self.episodes
 
-    def threads_per_run(self) -> int | None:
-        """Torch threads of each parallel training (None: one training at a time, torch's default)."""
-        return None if self.parallel == 1 else max(1, len(os.sched_getaffinity(0)) // self.parallel)
+    def threads_per_run(self, pending: int) -> int | None:
+        """Torch threads of each of ``pending`` trainings run side by side (None: one training at a time, torch's
+        default); a batch with fewer unfinished runs than ``parallel`` shares the cores among those."""
+        if self.parallel == 1:
+            return None
+        return max(1, len(os.sched_getaffinity(0)) // max(1, min(self.parallel, pending)))
 
 
 def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | None, seed: int, run_dir: Path,
@@ -285,6 +288,17 @@ def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple
     tmp.replace(path)
 
 
+def run_root(out: Path, name: str, seed: int) -> Path:
+    return out / "runs" / name / f"seed_{seed}"
+
+
+def training_batches(jobs: list[tuple], out: Path, parallel: int) -> list[list[tuple]]:
+    """``(arm, init, seed)`` jobs in batches of ``parallel`` trained side by side: finished runs first, so that the
+    unfinished ones (an arm added to a finished board, say) share batches rather than each train alone."""
+    ordered = sorted(jobs, key=lambda job: not (run_root(out, job[0], job[2]) / TRAIN_REPORT).exists())
+    return [ordered[i:i + parallel] for i in range(0, len(ordered), parallel)]
+
+
 def run_leaderboard(config: LeaderboardConfig) -> dict:
     from sugar_policy.bc.evaluate import wilson_interval
 
@@ -299,12 +313,13 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     timings = {"demos_minutes": (time.perf_counter() - start) / 60}
     rows, successes = [], {}
     jobs = [(name, init, seed) for seed in seeds for name, init in arms]  # a seed's arms train side by side
-    batches = [jobs[i:i + config.parallel] for i in range(0, len(jobs), config.parallel)]
+    batches = training_batches(jobs, out, config.parallel)
     for batch in batches:
-        roots = [out / "runs" / name / f"seed_{seed}" for name, _, seed in batch]
+        roots = [run_root(out, name, seed) for name, _, seed in batch]
         configs = [run_config(config, tasks, init, seed, root / "run", out / "demos")
                    for (_, init, seed), root in zip(batch, roots, strict=True)]
-        reports = train_runs(configs, config.threads_per_run())
+        pending = sum(not (root / TRAIN_REPORT).exists() for root in roots)
+        reports = train_runs(configs, config.threads_per_run(pending))
         for (name, _, seed), root, report in zip(batch, roots, reports, strict=True):
             start = time.perf_counter()
             checkpoint = (select_checkpoint(root / "run", list(tasks), config.select_checkpoints,

@@ -61,7 +61,7 @@ def test_paired_bootstrap_of_identical_arms_is_zero():
     assert point == pytest.approx(100 / 6) and low <= point <= high
 
 
-def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_path):
+def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_path, monkeypatch):
     from benchmarks.leaderboard import run_config
 
     def trainer(**kw):
@@ -71,10 +71,28 @@ def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_
     assert trainer(parallel=1).minutes == 60.0 and trainer(parallel=2).minutes == 120.0
     assert trainer(parallel=2, minutes=30.0).minutes == 30.0
     assert trainer(parallel=2, quick=True).minutes == 14.0
-    assert LeaderboardConfig(parallel=1).threads_per_run() is None
-    assert LeaderboardConfig(parallel=2).threads_per_run() >= 1
+    assert LeaderboardConfig(parallel=1).threads_per_run(2) is None
+    with monkeypatch.context() as patch:
+        patch.setattr("os.sched_getaffinity", lambda pid: {0, 1, 2, 3})
+        assert LeaderboardConfig(parallel=2).threads_per_run(2) == 2
+        assert LeaderboardConfig(parallel=2).threads_per_run(1) == 4  # a lone unfinished run gets every core
     with pytest.raises(ValueError, match="parallel"):
         LeaderboardConfig(parallel=0)
+
+
+def test_unfinished_runs_train_side_by_side_after_the_finished_ones(tmp_path):
+    from benchmarks.bc_runs import TRAIN_REPORT
+    from benchmarks.leaderboard import run_root, training_batches
+
+    jobs = [(arm, None, seed) for seed in (0, 1) for arm in ("scratch", "pretrained", "added")]
+    for arm in ("scratch", "pretrained"):
+        for seed in (0, 1):
+            run_root(tmp_path, arm, seed).mkdir(parents=True)
+            (run_root(tmp_path, arm, seed) / TRAIN_REPORT).write_text("{}")
+    batches = training_batches(jobs, tmp_path, 2)
+    assert batches[-1] == [("added", None, 0), ("added", None, 1)]
+    assert sorted(job for batch in batches for job in batch) == sorted(jobs)
+    assert training_batches(jobs, tmp_path / "empty", 2)[0] == jobs[:2]  # a new board keeps a seed's arms together
 
 
 def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes(tmp_path):
