@@ -19,6 +19,7 @@ from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 
 from sugar_envs.cameras import shoulder_camera_configs
+from sugar_envs.ground import kept_floor_visual
 from sugar_envs.registry import TaskSpec
 from sugar_envs.robot import BASE_POSE, REST_QPOS, ROBOT_UIDS
 
@@ -86,7 +87,8 @@ class SugarTaskEnv(BaseEnv):
 
     def _load_scene(self, options: dict):
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=0.0)
-        self.table_scene.build()
+        with kept_floor_visual():
+            self.table_scene.build()
         self.build_objects()
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):

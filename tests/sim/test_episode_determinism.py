@@ -93,3 +93,35 @@ def test_each_controller_config_is_a_fresh_copy():
     env.close()
     assert second is not first and "not a joint" not in second["arm"].joint_names
     assert second["gripper"] is not None
+
+
+def test_a_rebuilt_scene_gets_the_same_floor_without_remaking_its_mesh(monkeypatch):
+    """The floor's 100 x 100 m visual mesh is made once per process (~3 ms a rebuild in Python); a rebuilt scene's
+    floor has the same vertices, triangles, uvs and texture, and the same collision plane."""
+    import sapien
+    from mani_skill.utils.building import ground
+
+    from sugar_envs import ground as kept_ground
+
+    made = []
+    monkeypatch.setattr(kept_ground, "_FLOOR_SHAPES", {})
+    monkeypatch.setattr(kept_ground, "build_ground", lambda *a, **k: made.append(1) or ground.build_ground(*a, **k))
+
+    def floor(env):
+        entity = env.unwrapped._task.table_scene.ground._objs[0]
+        part = entity.find_component_by_type(sapien.render.RenderBodyComponent).render_shapes[0].parts[0]
+        planes = entity.find_component_by_type(sapien.physx.PhysxRigidStaticComponent).collision_shapes
+        return (part.vertices, part.triangles, part.get_vertex_uv(), part.material.base_color_texture.filename,
+                [(type(p).__name__, *p.local_pose.p, *p.local_pose.q) for p in planes])
+
+    env = gymnasium.make("SugarReachTarget-v0")
+    env.reset(seed=0)
+    first = floor(env)
+    env.step(env.unwrapped.expert_keysteps()[0])
+    env.reset(seed=1)  # rebuilt: the simulation stepped
+    rebuilt = floor(env)
+    env.close()
+    assert len(made) == 1, f"the floor mesh was made {len(made)} times for two builds"
+    for a, b in zip(first[:3], rebuilt[:3], strict=True):
+        assert np.array_equal(a, b)
+    assert first[3] == rebuilt[3] and first[4] == rebuilt[4] and len(first[4]) == 1
