@@ -27,7 +27,7 @@ def _floor_with_kept_visual(scene, floor_width: int = 100, altitude: float = 0.0
         actor = build_ground(scene, floor_width=floor_width, altitude=altitude, **options)
         if not options and not scene.parallel_in_single_scene and scene.can_render():
             component = actor._objs[0].find_component_by_type(sapien.render.RenderBodyComponent)
-            _FLOOR_SHAPES[key] = component.render_shapes[0]
+            _FLOOR_SHAPES[key] = component.render_shapes[0].clone()  # unattached: keeps no scene alive
         return actor
     builder = scene.create_actor_builder()
     builder.add_plane_collision(sapien.Pose(p=[0, 0, altitude], q=_PLANE_ROTATION))
