@@ -22,7 +22,7 @@ from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
-from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, resolve_weights_dir
+from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, under_prefix, weight_names
 from sugar_policy.model.text import build_text_encoder
 from sugar_policy.strict import reject_unknown_keys
 from sugar_policy.trainer import Trainer, TrainerConfig, init_distributed
@@ -53,6 +53,9 @@ class TrainConfig:
     init: str | None = None
     """Pre-trained weights loaded by name and shape before training: a shipped checkpoint (``sugar-cpu``), a
     pre-training run or checkpoint (``sugar-bc pretrain``), or a saved policy or training run."""
+    init_skip: tuple[str, ...] = ()
+    """With ``init``, parameter-name prefixes not loaded, which start fresh (``decoder``, ``encoder.tokenizer``): to
+    find which pre-trained part helps; ``init_report.json`` lists them under ``skipped``."""
     init_lr_scale: float = 0.4
     """With ``init``, the run trains at this times the learning rate (SUGAR: 2e-5 pre-trained against 5e-5 from
     scratch); the lr it trains at is what ``config.json`` records."""
@@ -102,6 +105,10 @@ class TrainConfig:
             raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
         if not 0 < self.init_lr_scale <= 1:
             raise ValueError(f"init_lr_scale must be in (0, 1], got {self.init_lr_scale}")
+        if self.init_skip and self.init is None:
+            raise ValueError("init_skip needs init (the pre-trained weights it leaves out parts of)")
+        if not all(isinstance(prefix, str) and prefix.strip(".") == prefix and prefix for prefix in self.init_skip):
+            raise ValueError(f"init_skip must be dotted parameter-name prefixes like 'decoder', got {self.init_skip!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -111,6 +118,8 @@ class TrainConfig:
         """Strict: unknown keys are errors."""
         reject_unknown_keys(cls, values, "train config")
         values = {**values, "tasks": tuple(values["tasks"])}
+        if "init_skip" in values:  # JSON keeps it as a list
+            values["init_skip"] = tuple(values["init_skip"])
         if isinstance(values.get("text"), dict):
             values["text"] = TextConfig.from_dict(values["text"])
         if isinstance(values.get("trainer"), dict):
@@ -242,7 +251,10 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         raise ValueError("TrainConfig.data is None: collect the demos first (sugar-bc collect, or sugar-bc train "
                          "without --data, which collects into the cache)")
     if config.init is not None:
-        resolve_weights_dir(config.init)
+        names = weight_names(config.init)
+        unmatched = [prefix for prefix in config.init_skip if not any(under_prefix(n, (prefix,)) for n in names)]
+        if unmatched:
+            raise ValueError(f"init_skip {unmatched} match no tensor of {config.init} (names look like {names[0]!r})")
         config = with_init_lr(config)
     rank, world = init_distributed()
     layout = RunLayout(config.out)
@@ -266,12 +278,13 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         policy = SugarPolicy(model_config, config.text, env_options, config.tasks)
         policy.attach_text_encoder(text_encoder)
         if config.init is not None and not resume:
-            report = load_matching_parameters(policy, config.init)
+            report = load_matching_parameters(policy, config.init, config.init_skip)
             if rank == 0:
                 write_json_atomic(layout.root / "init_report.json", report)
                 tqdm.write(f"init from {config.init}: {len(report['loaded'])} tensors loaded, "
                            f"{len(report['shape_mismatch'])} shape mismatches, "
-                           f"{len(report['not_in_checkpoint'])} not in the checkpoint (start fresh)")
+                           f"{len(report['not_in_checkpoint'])} not in the checkpoint and "
+                           f"{len(report['skipped'])} skipped (start fresh)")
         return dataset, policy
 
     def save_model(policy: SugarPolicy, directory: Path, step: int) -> None:

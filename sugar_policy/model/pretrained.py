@@ -194,9 +194,23 @@ def resolve_weights_dir(source: str | Path) -> Path:
     return resolve_policy_dir(path)
 
 
-def load_matching_parameters(model: torch.nn.Module, source: str | Path) -> dict:
+def weight_names(source: str | Path) -> list[str]:
+    """The tensor names in the weights at ``source`` (``resolve_weights_dir``), without loading them."""
+    from safetensors import safe_open
+
+    with safe_open(str(resolve_weights_dir(source) / WEIGHTS_FILE), "pt") as weights:
+        return list(weights.keys())
+
+
+def under_prefix(name: str, prefixes: tuple[str, ...]) -> bool:
+    """Whether the dotted ``name`` is one of ``prefixes`` or inside one (``decoder`` holds ``decoder.norm.weight``)."""
+    return any(name == prefix or name.startswith(prefix + ".") for prefix in prefixes)
+
+
+def load_matching_parameters(model: torch.nn.Module, source: str | Path, skip: tuple[str, ...] = ()) -> dict:
     """Load every parameter of the weights at ``source`` (``resolve_weights_dir``) whose name and shape match
-    (pre-trained weights); report what loaded and what not."""
+    (pre-trained weights), except those under a ``skip`` prefix, which keep their fresh values; report what loaded
+    and what not."""
     from safetensors.torch import load_file
 
     directory = resolve_weights_dir(source)
@@ -207,11 +221,14 @@ def load_matching_parameters(model: torch.nn.Module, source: str | Path) -> dict
     for name, tensor in own.items():
         if name not in state and by_storage.get(tensor.data_ptr()) is not None:
             state[name] = state[by_storage[tensor.data_ptr()]]
+    skipped = sorted(k for k in state if k in own and under_prefix(k, skip))
+    state = {k: v for k, v in state.items() if not under_prefix(k, skip)}
     loaded = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     model.load_state_dict(loaded, strict=False)
     return {
         "checkpoint": str(directory),
         "loaded": sorted(loaded),
+        "skipped": skipped,
         "shape_mismatch": sorted(k for k, v in state.items() if k in own and own[k].shape != v.shape),
         "not_in_model": sorted(k for k in state if k not in own),
         "not_in_checkpoint": sorted(k for k in own if k not in state),

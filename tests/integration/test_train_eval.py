@@ -91,6 +91,12 @@ def test_init_loads_parameters_by_name_and_shape(demos, tmp_path):
     assert "encoder.blocks.0.attn.q.weight" in report["loaded"]
     train(config(demos, tmp_path / "init", steps=2, init=str(tmp_path / "source")))
     assert json.loads((tmp_path / "init" / "init_report.json").read_text())["shape_mismatch"] == []
+    train(config(demos, tmp_path / "part", steps=2, init=str(tmp_path / "source"), init_skip=("decoder",)))
+    report = json.loads((tmp_path / "part" / "init_report.json").read_text())
+    assert report["skipped"] and all(name.startswith("decoder.") for name in report["skipped"])
+    with pytest.raises(ValueError, match="match no tensor"):
+        train(config(demos, tmp_path / "typo", steps=2, init=str(tmp_path / "source"), init_skip=("decodr",)))
+    assert not (tmp_path / "typo").exists()
 
 
 def test_a_trained_policy_runs_in_a_plain_gymnasium_loop(demos, tmp_path):

@@ -142,3 +142,18 @@ def test_init_loads_parameters_by_name_and_shape_from_a_saved_policy(tmp_path):
     report = load_matching_parameters(wider, tmp_path / "source")
     assert "encoder.tokenizer.local_part.weight" in report["shape_mismatch"]
     assert "encoder.blocks.0.attn.q.weight" in report["loaded"]
+
+
+def test_init_leaves_skipped_parts_fresh_and_reports_them(tmp_path):
+    tiny_policy(seed=1).save_pretrained(tmp_path / "source")
+    source = SugarPolicy.from_pretrained(tmp_path / "source")
+    target = tiny_policy(seed=2)
+    fresh = {k: v.clone() for k, v in target.state_dict().items()}
+    report = load_matching_parameters(target, tmp_path / "source", skip=("decoder", "encoder.tokenizer"))
+    assert report["skipped"] and all(k.startswith(("decoder.", "encoder.tokenizer.")) for k in report["skipped"])
+    assert not any(k.startswith(("decoder.", "encoder.tokenizer.")) for k in report["loaded"])
+    state = target.state_dict()
+    assert torch.equal(state["decoder.cross_blocks.0.attn.q.weight"], fresh["decoder.cross_blocks.0.attn.q.weight"])
+    assert torch.equal(state["encoder.blocks.0.attn.q.weight"], source.state_dict()["encoder.blocks.0.attn.q.weight"])
+    # a prefix is a whole dotted part: "encoder.block" skips nothing
+    assert load_matching_parameters(tiny_policy(seed=2), tmp_path / "source", skip=("encoder.block",))["skipped"] == []
