@@ -23,9 +23,10 @@ _PLANE_ROTATION = [0.7071068, 0, -0.7071068, 0]
 
 def _floor_with_kept_visual(scene, floor_width: int = 100, altitude: float = 0.0, **options):
     key = (floor_width, float(altitude))
-    if options or scene.parallel_in_single_scene or not scene.can_render() or key not in _FLOOR_SHAPES:
+    reusable = not options and not scene.parallel_in_single_scene and scene.can_render()
+    if not reusable or key not in _FLOOR_SHAPES:
         actor = build_ground(scene, floor_width=floor_width, altitude=altitude, **options)
-        if not options and not scene.parallel_in_single_scene and scene.can_render():
+        if reusable:
             component = actor._objs[0].find_component_by_type(sapien.render.RenderBodyComponent)
             _FLOOR_SHAPES[key] = component.render_shapes[0].clone()  # unattached: keeps no scene alive
         return actor
