@@ -21,6 +21,11 @@ from sugar_policy.model.pretrained import RunLayout, resolve_policy_dir
 TRAIN_REPORT = "train_report.json"
 
 
+def is_trained(root: Path) -> bool:
+    """Whether the run folder ``root`` (the parent of the run directory) holds a finished training."""
+    return (root / TRAIN_REPORT).exists()
+
+
 def ensure_demos(tasks: tuple[str, ...], demos: int, directory: Path, seed: int, workers: int = 1) -> None:
     """``demos`` demos of every task in ``directory`` (collected from ``seed`` on where missing)."""
     missing = []
@@ -74,7 +79,7 @@ def train_runs(configs: list[TrainConfig], threads: int | None = None) -> list[d
     order. Recipes are checked here first: a refusal in a pool worker would hang the pool."""
     for config in configs:
         refuse_other_recipe(config)
-    pending = [c for c in configs if not (Path(c.out).parent / TRAIN_REPORT).exists()]
+    pending = [c for c in configs if not is_trained(Path(c.out).parent)]
     if threads is None:
         for config in pending:
             train_run(config)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.bc_runs import TRAIN_REPORT, ensure_demos, evaluate_run, train_run
+from benchmarks.bc_runs import ensure_demos, evaluate_run, is_trained, train_run
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.train import TrainConfig
 from sugar_policy.trainer import OptimConfig, TrainerConfig
@@ -34,7 +34,7 @@ def run_one(args: argparse.Namespace, demo_seed: int, train_seed: int) -> dict:
                          data=str(draw / "demos"), offset_penalty=args.offset_penalty,
                          trainer=TrainerConfig(steps=args.steps, seed=train_seed, minutes=args.minutes,
                                                optim=OptimConfig(lr=args.lr)))
-    if not (root / TRAIN_REPORT).exists():
+    if not is_trained(root):
         ensure_demos((args.task,), args.demos, draw / "demos", demo_seed)
     report = train_run(config)
     result = evaluate_run(root / "run", [args.task], args.episodes, args.eval_seed)[args.task]

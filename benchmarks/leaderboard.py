@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.bc_runs import TRAIN_REPORT, ensure_demos, evaluate_run, heldout_run, select_checkpoint, train_runs
+from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, is_trained, select_checkpoint, train_runs
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, recipe_config
@@ -295,7 +295,7 @@ def run_root(out: Path, name: str, seed: int) -> Path:
 def training_batches(jobs: list[tuple], out: Path, parallel: int) -> list[list[tuple]]:
     """``(arm, init, seed)`` jobs in batches of ``parallel`` trained side by side: finished runs first, so that the
     unfinished ones (an arm added to a finished board, say) share batches rather than each train alone."""
-    ordered = sorted(jobs, key=lambda job: not (run_root(out, job[0], job[2]) / TRAIN_REPORT).exists())
+    ordered = sorted(jobs, key=lambda job: not is_trained(run_root(out, job[0], job[2])))
     return [ordered[i:i + parallel] for i in range(0, len(ordered), parallel)]
 
 
@@ -318,7 +318,7 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
         roots = [run_root(out, name, seed) for name, _, seed in batch]
         configs = [run_config(config, tasks, init, seed, root / "run", out / "demos")
                    for (_, init, seed), root in zip(batch, roots, strict=True)]
-        pending = sum(not (root / TRAIN_REPORT).exists() for root in roots)
+        pending = sum(not is_trained(root) for root in roots)
         reports = train_runs(configs, config.threads_per_run(pending))
         for (name, _, seed), root, report in zip(batch, roots, reports, strict=True):
             start = time.perf_counter()
