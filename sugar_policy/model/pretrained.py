@@ -209,8 +209,8 @@ def under_prefix(name: str, prefixes: tuple[str, ...]) -> bool:
 
 def load_matching_parameters(model: torch.nn.Module, source: str | Path, skip: tuple[str, ...] = ()) -> dict:
     """Load every parameter of the weights at ``source`` (``resolve_weights_dir``) whose name and shape match
-    (pre-trained weights), except those under a ``skip`` prefix, which keep their fresh values; report what loaded
-    and what not."""
+    (pre-trained weights), except those under a ``skip`` prefix and the tensors they share, which keep their fresh
+    values; report what loaded and what not."""
     from safetensors.torch import load_file
 
     directory = resolve_weights_dir(source)
@@ -221,14 +221,15 @@ def load_matching_parameters(model: torch.nn.Module, source: str | Path, skip: t
     for name, tensor in own.items():
         if name not in state and by_storage.get(tensor.data_ptr()) is not None:
             state[name] = state[by_storage[tensor.data_ptr()]]
-    skipped = sorted(k for k in state if k in own and under_prefix(k, skip))
-    state = {k: v for k, v in state.items() if not under_prefix(k, skip)}
-    loaded = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    # a tensor shared between names (that norm) stays fresh when any of its names is skipped
+    fresh_storage = {tensor.data_ptr() for name, tensor in own.items() if under_prefix(name, skip)}
+    loaded = {k: v for k, v in state.items()
+              if k in own and own[k].shape == v.shape and own[k].data_ptr() not in fresh_storage}
     model.load_state_dict(loaded, strict=False)
     return {
         "checkpoint": str(directory),
         "loaded": sorted(loaded),
-        "skipped": skipped,
+        "skipped": sorted(k for k in state if k in own and under_prefix(k, skip)),
         "shape_mismatch": sorted(k for k, v in state.items() if k in own and own[k].shape != v.shape),
         "not_in_model": sorted(k for k in state if k not in own),
         "not_in_checkpoint": sorted(k for k in own if k not in state),

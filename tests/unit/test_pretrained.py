@@ -155,5 +155,12 @@ def test_init_leaves_skipped_parts_fresh_and_reports_them(tmp_path):
     state = target.state_dict()
     assert torch.equal(state["decoder.cross_blocks.0.attn.q.weight"], fresh["decoder.cross_blocks.0.attn.q.weight"])
     assert torch.equal(state["encoder.blocks.0.attn.q.weight"], source.state_dict()["encoder.blocks.0.attn.q.weight"])
+    # the decoder's final norm is the encoder's: skipping the decoder keeps it fresh, and it is not reported loaded
+    # under its other name, nor missing from the checkpoint
+    without_decoder = tiny_policy(seed=2)
+    report = load_matching_parameters(without_decoder, tmp_path / "source", skip=("decoder",))
+    assert "decoder.norm.weight" in report["skipped"] and "encoder.norm.weight" not in report["loaded"]
+    assert "decoder.norm.weight" not in report["not_in_checkpoint"] and report["not_in_checkpoint"] == []
+    assert torch.equal(without_decoder.decoder.norm.weight, fresh["decoder.norm.weight"])
     # a prefix is a whole dotted part: "encoder.block" skips nothing
     assert load_matching_parameters(tiny_policy(seed=2), tmp_path / "source", skip=("encoder.block",))["skipped"] == []
