@@ -4,9 +4,11 @@ with the same recipe, evaluated on the same episodes; pre-trained against scratc
     python benchmarks/leaderboard.py                       # scratch and sugar-cpu, 10 demos, 3 seeds, 50 episodes
     python benchmarks/leaderboard.py --quick               # two tasks, one seed, 10 episodes, 7-minute runs
     python benchmarks/leaderboard.py --init runs/my-pretrain --init other=runs/other   # more arms
+    python benchmarks/leaderboard.py --init fresh-tok=sugar-cpu --init-skip fresh-tok=encoder.tokenizer
 
 Arms: ``scratch`` (no init) and ``pretrained`` (``--pretrained``, the shipped ``sugar-cpu``) by default; each
-``--init [NAME=]RUN_OR_NAME`` adds one. Every arm trains with ``--recipe`` (``multitask-cpu``) on ``--demos``
+``--init [NAME=]RUN_OR_NAME`` adds one, and ``--init-skip NAME=PREFIX[,PREFIX...]`` leaves parts of its init
+fresh (``sugar-bc train --init-skip``). Every arm trains with ``--recipe`` (``multitask-cpu``) on ``--demos``
 demos per task (variation 0, from seed ``--demo-seed``), for each of ``--seeds``; an arm with an init trains at
 the recipe's ``init_lr_scale`` times its learning rate, as SUGAR does, and the run config records it. Each
 trained policy is evaluated on ``--episodes`` scenes per task from seed ``--eval-seed`` with the task's keystep
@@ -33,7 +35,7 @@ import tyro
 from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, is_trained, select_checkpoint, train_runs
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
-from sugar_policy.bc.train import RECIPES, recipe_config
+from sugar_policy.bc.train import RECIPES, check_init_skip, recipe_config
 
 QUICK_TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
 QUICK_MINUTES = 7.0
@@ -42,6 +44,16 @@ BOOTSTRAP_SAMPLES = 2000
 PAPER_REFERENCE = (("SUGAR, scratch", 85.9), ("SUGAR, pre-trained (ShapeNet multi-object)", 93.0),
                    ("SUGAR, pre-trained (ensemble multi-object)", 93.0), ("PolarNet", 89.8), ("Hiveformer", 83.3))
 """Ten-task mean success (%) published in the SUGAR paper (Table 4): RLBench scenes, 100 demos per task."""
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One row of the board: a name, the weights its policies start from (None: scratch) and the parts of them
+    left fresh."""
+
+    name: str
+    init: str | None
+    skip: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -56,6 +68,9 @@ class LeaderboardConfig:
     """Init of the ``pretrained`` arm (None: no such arm)."""
     init: tuple[str, ...] = ()
     """More arms, each ``NAME=RUN_OR_NAME`` or ``RUN_OR_NAME`` (named after it)."""
+    init_skip: tuple[str, ...] = ()
+    """Parts of an arm's init that start fresh, each ``NAME=PREFIX[,PREFIX...]``: arm ``NAME`` loads its init
+    without the tensors under those dotted name prefixes (``sugar-bc train --init-skip``)."""
     tasks: tuple[str, ...] | None = None
     """Tasks (default: every registered task; ``--quick``: two)."""
     demos: int = 10
@@ -109,18 +124,36 @@ class LeaderboardConfig:
                              f"episodes {test.start}-{test.stop - 1}; choose another --select-seed")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and at least one, got {self.seeds}")
-        names = [name for name, _ in self.arms()]
+        names = [arm.name for arm in self.arms()]
         if len(set(names)) != len(names):
             raise ValueError(f"arm names must be distinct, got {names}")
 
-    def arms(self) -> list[tuple[str, str | None]]:
-        """(name, init) of every arm, scratch first."""
-        arms = [("scratch", None)]
+    def skips(self) -> dict[str, tuple[str, ...]]:
+        """``init_skip`` as {arm name: prefixes}, checked against the arms that have an init."""
+        skips = {}
+        for entry in self.init_skip:
+            name, _, prefixes = entry.partition("=")
+            skip = tuple(p for p in prefixes.split(",") if p)
+            if not name or not skip or name in skips:
+                raise ValueError(f"init_skip entries must be NAME=PREFIX[,PREFIX...] with one entry per arm, "
+                                 f"got {self.init_skip}")
+            skips[name] = skip
+        return skips
+
+    def arms(self) -> list[Arm]:
+        """Every arm, scratch first."""
+        skips = self.skips()
+        arms = [Arm("scratch", None)]
         if self.pretrained is not None:
-            arms.append(("pretrained", self.pretrained))
+            arms.append(Arm("pretrained", self.pretrained, skips.get("pretrained", ())))
         for entry in self.init:
             name, _, source = entry.rpartition("=")
-            arms.append((name or Path(source).name, source))
+            name = name or Path(source).name
+            arms.append(Arm(name, source, skips.get(name, ())))
+        unknown = set(skips) - {arm.name for arm in arms if arm.init is not None}
+        if unknown:
+            raise ValueError(f"init_skip names {sorted(unknown)}, which are no arm with an init "
+                             f"({[arm.name for arm in arms[1:]]})")
         return arms
 
     def task_list(self) -> tuple[str, ...]:
@@ -147,9 +180,9 @@ class LeaderboardConfig:
         return max(1, len(os.sched_getaffinity(0)) // max(1, min(self.parallel, pending)))
 
 
-def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], init: str | None, seed: int, run_dir: Path,
-               demos: Path):
-    overrides = {"tasks": tasks, "out": str(run_dir), "data": str(demos), "demos": config.demos, "init": init}
+def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], arm: Arm, seed: int, run_dir: Path, demos: Path):
+    overrides = {"tasks": tasks, "out": str(run_dir), "data": str(demos), "demos": config.demos, "init": arm.init,
+                 "init_skip": arm.skip}
     base = recipe_config(config.recipe, **overrides)
     trainer = base.trainer
     changes = {"seed": seed}
@@ -230,6 +263,9 @@ def markdown(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: t
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
              f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
              header, "|---|---|" + "---|" * len(tasks)]
+    starts = [f"{arm.name}: " + ("no init" if arm.init is None else arm.init)
+              + (f" without {', '.join(arm.skip)}" if arm.skip else "") for arm in config.arms()]
+    lines[1:1] = ["", "Arms (the weights each starts from): " + "; ".join(starts) + "."]
     for arm in arms:
         per_task = [[rate[(arm, s, t)] for s in seeds] for t in tasks]
         means = [float(np.mean([rate[(arm, s, t)] for t in tasks])) for s in seeds]
@@ -292,10 +328,10 @@ def run_root(out: Path, name: str, seed: int) -> Path:
     return out / "runs" / name / f"seed_{seed}"
 
 
-def training_batches(jobs: list[tuple], out: Path, parallel: int) -> list[list[tuple]]:
-    """``(arm, init, seed)`` jobs in batches of ``parallel`` trained side by side: finished runs first, so that the
+def training_batches(jobs: list[tuple[Arm, int]], out: Path, parallel: int) -> list[list[tuple[Arm, int]]]:
+    """``(arm, seed)`` jobs in batches of ``parallel`` trained side by side: finished runs first, so that the
     unfinished ones (an arm added to a finished board, say) share batches rather than each train alone."""
-    ordered = sorted(jobs, key=lambda job: not is_trained(run_root(out, job[0], job[2])))
+    ordered = sorted(jobs, key=lambda job: not is_trained(run_root(out, job[0].name, job[1])))
     return [ordered[i:i + parallel] for i in range(0, len(ordered), parallel)]
 
 
@@ -305,6 +341,9 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     out = Path(config.out).resolve()
     tasks, seeds, episodes = config.task_list(), config.seed_list(), config.episode_count()
     arms = config.arms()
+    for arm in arms:  # a mistyped prefix fails now, not after the demos
+        if arm.skip:
+            check_init_skip(arm.init, arm.skip)
     start = time.perf_counter()
     ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
     if config.heldout_demos:
@@ -312,15 +351,16 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
         refuse_shared_seeds(tasks, out / "demos", out / "heldout_demos")
     timings = {"demos_minutes": (time.perf_counter() - start) / 60}
     rows, successes = [], {}
-    jobs = [(name, init, seed) for seed in seeds for name, init in arms]  # a seed's arms train side by side
+    jobs = [(arm, seed) for seed in seeds for arm in arms]  # a seed's arms train side by side
     batches = training_batches(jobs, out, config.parallel)
     for batch in batches:
-        roots = [run_root(out, name, seed) for name, _, seed in batch]
-        configs = [run_config(config, tasks, init, seed, root / "run", out / "demos")
-                   for (_, init, seed), root in zip(batch, roots, strict=True)]
+        roots = [run_root(out, arm.name, seed) for arm, seed in batch]
+        configs = [run_config(config, tasks, arm, seed, root / "run", out / "demos")
+                   for (arm, seed), root in zip(batch, roots, strict=True)]
         pending = sum(not is_trained(root) for root in roots)
         reports = train_runs(configs, config.threads_per_run(pending))
-        for (name, _, seed), root, report in zip(batch, roots, reports, strict=True):
+        for (arm, seed), root, report in zip(batch, roots, reports, strict=True):
+            name = arm.name
             start = time.perf_counter()
             checkpoint = (select_checkpoint(root / "run", list(tasks), config.select_checkpoints,
                                             config.select_episodes, config.select_seed, config.workers)
@@ -340,8 +380,8 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
                              "checkpoint": result["checkpoint"], "commit": result["commit"], "recipe": saved,
                              **keystep_summary(heldout.get(task))})
     rng = np.random.default_rng(0)
-    differences = {name: paired_bootstrap(successes, name, "scratch", seeds, tasks, rng) for name, _ in arms[1:]}
-    names = [name for name, _ in arms]
+    differences = {arm.name: paired_bootstrap(successes, arm.name, "scratch", seeds, tasks, rng) for arm in arms[1:]}
+    names = [arm.name for arm in arms]
     results = {"config": asdict(config), "tasks": list(tasks), "seeds": list(seeds), "episodes": episodes,
                "commit": git_commit(), "runs": rows, "timings": timings,
                "differences": {arm: {t: list(v) for t, v in d.items()} for arm, d in differences.items()}}

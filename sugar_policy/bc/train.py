@@ -242,6 +242,14 @@ def with_init_lr(config: TrainConfig) -> TrainConfig:
     return replace(config, trainer=replace(config.trainer, optim=optim))
 
 
+def check_init_skip(init: str, skip: tuple[str, ...]) -> None:
+    """ValueError when a prefix of ``skip`` names no tensor of the weights ``init`` (a typo would load everything)."""
+    names = weight_names(init)
+    unmatched = [prefix for prefix in skip if not any(under_prefix(n, (prefix,)) for n in names)]
+    if unmatched:
+        raise ValueError(f"init_skip {unmatched} match no tensor of {init} (names look like {names[0]!r})")
+
+
 def train(config: TrainConfig, resume: bool = False) -> Path:
     """Train (or resume) a run on the demos in ``config.data``; returns the last checkpoint directory.
 
@@ -251,10 +259,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         raise ValueError("TrainConfig.data is None: collect the demos first (sugar-bc collect, or sugar-bc train "
                          "without --data, which collects into the cache)")
     if config.init is not None:
-        names = weight_names(config.init)
-        unmatched = [prefix for prefix in config.init_skip if not any(under_prefix(n, (prefix,)) for n in names)]
-        if unmatched:
-            raise ValueError(f"init_skip {unmatched} match no tensor of {config.init} (names look like {names[0]!r})")
+        check_init_skip(config.init, config.init_skip)
         config = with_init_lr(config)
     rank, world = init_distributed()
     layout = RunLayout(config.out)

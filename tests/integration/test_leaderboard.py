@@ -62,11 +62,11 @@ def test_paired_bootstrap_of_identical_arms_is_zero():
 
 
 def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_path, monkeypatch):
-    from benchmarks.leaderboard import run_config
+    from benchmarks.leaderboard import Arm, run_config
 
     def trainer(**kw):
         config = LeaderboardConfig(out=str(tmp_path), tasks=TASKS, **kw)
-        return run_config(config, TASKS, None, 0, tmp_path / "run", tmp_path / "demos").trainer
+        return run_config(config, TASKS, Arm("scratch", None), 0, tmp_path / "run", tmp_path / "demos").trainer
 
     assert trainer(parallel=1).minutes == 60.0 and trainer(parallel=2).minutes == 120.0
     assert trainer(parallel=2, minutes=30.0).minutes == 30.0
@@ -82,16 +82,18 @@ def test_parallel_runs_share_the_machine_and_scale_only_the_recipe_time_cap(tmp_
 
 def test_unfinished_runs_train_side_by_side_after_the_finished_ones(tmp_path):
     from benchmarks.bc_runs import TRAIN_REPORT
-    from benchmarks.leaderboard import run_root, training_batches
+    from benchmarks.leaderboard import Arm, run_root, training_batches
 
-    jobs = [(arm, None, seed) for seed in (0, 1) for arm in ("scratch", "pretrained", "added")]
+    arms = {name: Arm(name, None) for name in ("scratch", "pretrained", "added")}
+    jobs = [(arm, seed) for seed in (0, 1) for arm in arms.values()]
     for arm in ("scratch", "pretrained"):
         for seed in (0, 1):
             run_root(tmp_path, arm, seed).mkdir(parents=True)
             (run_root(tmp_path, arm, seed) / TRAIN_REPORT).write_text("{}")
     batches = training_batches(jobs, tmp_path, 2)
-    assert batches[-1] == [("added", None, 0), ("added", None, 1)]
-    assert sorted(job for batch in batches for job in batch) == sorted(jobs)
+    assert batches[-1] == [(arms["added"], 0), (arms["added"], 1)]
+    assert sorted((arm.name, seed) for batch in batches for arm, seed in batch) == sorted(
+        (arm.name, seed) for arm, seed in jobs)
     assert training_batches(jobs, tmp_path / "empty", 2)[0] == jobs[:2]  # a new board keeps a seed's arms together
 
 
@@ -115,3 +117,23 @@ def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes
     assert report["seeds"] == [100, 101] and report["checkpoint"] == str(best)
     with pytest.raises(ValueError, match="overlap"):
         LeaderboardConfig(select_checkpoints=2, select_seed=190, select_episodes=20)
+
+
+def test_an_arm_can_leave_parts_of_its_init_fresh(tmp_path):
+    from benchmarks.leaderboard import Arm, run_config
+
+    config = LeaderboardConfig(out=str(tmp_path / "board"), tasks=TASKS, init=("fresh=sugar-cpu",),
+                               init_skip=("fresh=encoder.tokenizer,decoder",))
+    assert config.arms() == [Arm("scratch", None), Arm("pretrained", "sugar-cpu"),
+                             Arm("fresh", "sugar-cpu", ("encoder.tokenizer", "decoder"))]
+    train = run_config(config, TASKS, config.arms()[2], 0, tmp_path / "run", tmp_path / "demos")
+    assert train.init == "sugar-cpu" and train.init_skip == ("encoder.tokenizer", "decoder")
+    assert run_config(config, TASKS, config.arms()[1], 0, tmp_path / "run", tmp_path / "demos").init_skip == ()
+    for bad in (("nobody=decoder",), ("scratch=decoder",), ("fresh=",), ("fresh=decoder", "fresh=encoder")):
+        with pytest.raises(ValueError, match="init_skip"):
+            LeaderboardConfig(tasks=TASKS, init=("fresh=sugar-cpu",), init_skip=bad)
+    typo = LeaderboardConfig(out=str(tmp_path / "typo"), tasks=TASKS, init=("fresh=sugar-cpu",),
+                             init_skip=("fresh=encoder.tokeniser",))
+    with pytest.raises(ValueError, match="match no tensor"):
+        run_leaderboard(typo)
+    assert not (tmp_path / "typo").exists()  # refused before any demo is collected
