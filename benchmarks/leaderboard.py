@@ -66,9 +66,10 @@ class LeaderboardConfig:
     """Training recipe of every arm (``sugar-bc train --recipe``)."""
     pretrained: str | None = "sugar-cpu"
     """Init of the ``pretrained`` arm (None: no such arm)."""
-    init: tuple[str, ...] = ()
-    """More arms, each ``NAME=RUN_OR_NAME`` or ``RUN_OR_NAME`` (named after it)."""
-    init_skip: tuple[str, ...] = ()
+    # repeated flags append (``--init a --init b``) rather than the last one silently replacing the others
+    init: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """More arms, each ``NAME=RUN_OR_NAME`` or ``RUN_OR_NAME`` (named after it); one flag per arm."""
+    init_skip: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
     """Parts of an arm's init that start fresh, each ``NAME=PREFIX[,PREFIX...]``: arm ``NAME`` loads its init
     without the tensors under those dotted name prefixes (``sugar-bc train --init-skip``)."""
     tasks: tuple[str, ...] | None = None

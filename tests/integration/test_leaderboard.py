@@ -137,3 +137,12 @@ def test_an_arm_can_leave_parts_of_its_init_fresh(tmp_path):
     with pytest.raises(ValueError, match="match no tensor"):
         run_leaderboard(typo)
     assert not (tmp_path / "typo").exists()  # refused before any demo is collected
+
+
+def test_repeated_init_flags_add_arms_instead_of_replacing_each_other():
+    import tyro
+
+    config = tyro.cli(LeaderboardConfig, args=["--init", "a=sugar-cpu", "--init", "b=sugar-cpu",
+                                               "--init-skip", "a=decoder", "--init-skip", "b=encoder.tokenizer"])
+    assert [(arm.name, arm.skip) for arm in config.arms()] == [
+        ("scratch", ()), ("pretrained", ()), ("a", ("decoder",)), ("b", ("encoder.tokenizer",))]
