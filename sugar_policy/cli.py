@@ -346,7 +346,7 @@ COMMANDS = {
 
 
 def recipe_in(args: list[str]) -> str | None:
-    """The value of ``--recipe NAME`` / ``--recipe=NAME`` in ``args`` (the last one), else None."""
+    """The value of ``--recipe NAME`` / ``--recipe=NAME`` in ``args``, else None."""
     name = None
     for i, arg in enumerate(args):
         if arg == "--recipe" and i + 1 < len(args):
@@ -356,11 +356,25 @@ def recipe_in(args: list[str]) -> str | None:
     return name
 
 
+def refuse_repeated_options(args: list[str]) -> None:
+    """ValueError when an option is given twice: the parser would keep the last one silently, which drops the
+    values of a first ``--init-skip decoder`` or ``--tasks A`` without a word."""
+    seen = set()
+    for arg in args:
+        if arg.startswith("--") and len(arg) > 2:
+            option = arg.split("=", 1)[0].replace("_", "-")
+            if option in seen:
+                raise ValueError(f"{option} is given twice; give each option once, with all its values after it "
+                                 f"({option} A B)")
+            seen.add(option)
+
+
 def parse_command(name: str, args: list[str]):
     """The config of command ``name`` from its arguments (earlier spellings accepted). ``train --recipe R``
     takes recipe R's settings as the defaults of every other option (``--help`` then shows them)."""
     config_type = COMMANDS[name][0]
     args = [LEGACY_FLAGS.get(name, {}).get(arg, arg) for arg in args]
+    refuse_repeated_options(args)
     default, recipe = None, recipe_in(args) if name == "train" else None
     if recipe not in (None, "None"):  # "None" is how tyro spells no recipe
         from sugar_policy.bc.train import recipe_config

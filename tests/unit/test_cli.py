@@ -84,3 +84,14 @@ def test_bad_values_are_errors_with_the_field_named(capsys):
     assert main(["collect", "--tasks", "all", "--out", "d", "--max-failures", "-1"]) == 2
     assert "max_failures must be >= 0" in capsys.readouterr().err
     assert main(["nonsense"]) == 2 and set(COMMANDS) <= set(capsys.readouterr().err.split())
+
+
+def test_an_option_given_twice_is_an_error_not_a_silent_last_one_wins(capsys):
+    assert main(["train", "--tasks", "SugarReachTarget-v0", "--out", "x", "--init", "sugar-cpu",
+                 "--init-skip", "decoder", "--init_skip=encoder.tokenizer"]) == 2
+    assert "--init-skip is given twice" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", "run", "--tasks", "A", "--tasks", "B"]) == 2
+    assert "--tasks is given twice" in capsys.readouterr().err
+    config = parse_command("train", ["--tasks", "SugarReachTarget-v0", "--out", "x", "--init", "sugar-cpu",
+                                     "--init-skip", "decoder", "encoder.tokenizer"]).config
+    assert config.init_skip == ("decoder", "encoder.tokenizer")
