@@ -131,7 +131,7 @@ class KeystepEnv(gymnasium.Env):
         start = time.perf_counter()
         obs = self._observe()
         self.timing = StepTiming(observe=time.perf_counter() - start)
-        return obs, self._info(self._success())
+        return obs, self._info(self._task_state()["success"])
 
     def step(self, action):
         if self._episode_over is not None:
@@ -163,10 +163,11 @@ class KeystepEnv(gymnasium.Env):
         obs = self._observe()
         timing.observe = time.perf_counter() - start
         self.timing = timing
-        success = self._success()
+        state = self._task_state()
+        success = state["success"]
         info = self._info(success)
         info.update(planner_status=status, position_error=float(error), attempts=attempts,
-                    low_level_steps=steps, action_clipped=clipped)
+                    low_level_steps=steps, action_clipped=clipped, task_state=state)
         if success:  # truncation is Gymnasium's TimeLimit, which sugar_envs.wrappers.EpisodeGuard watches
             self._episode_over = f"the episode terminated (success) at keystep {self._keystep}"
         return obs, float(success), success, False, info
@@ -269,8 +270,11 @@ class KeystepEnv(gymnasium.Env):
             self._control(hold)
         return GRIPPER_STEPS
 
-    def _success(self) -> bool:
-        return bool(self.task.evaluate()["success"][0])
+    def _task_state(self) -> dict[str, bool | float]:
+        """The task's own evaluation now: ``success`` and the conditions it is made of (``grasped``, ``offset``, ...),
+        as plain bools and floats."""
+        return {name: (bool(value[0]) if value.dtype == torch.bool else float(value[0]))
+                for name, value in self.task.evaluate().items()}
 
     def _info(self, success: bool) -> dict:
         instructions = self.task.instructions()

@@ -66,14 +66,21 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
 
 def run_episode(policy: SugarPolicy, env, task_id: str, episode_seed: int, variation: int, record: bool = False,
                 out: Path | None = None) -> dict:
-    """One closed-loop episode: its seed, variation, success, keysteps and final gripper pose."""
+    """One closed-loop episode: its seed, variation, success, keysteps, final gripper pose, and per keystep what was
+    asked and what came of it (``trace``: the action, the planner's status, how far the arm stayed from the asked
+    position, and the task's own conditions after it), which says at which keystep a failed episode went wrong."""
     obs, info = env.reset(seed=episode_seed, options={"variation": variation})
     policy.reset(seed=episode_seed)
     frames = [env.render()] if record else []
+    trace = []
     done = False
     while not done:
-        obs, _, terminated, truncated, info = env.step(policy.select_action(obs))
+        action = policy.select_action(obs)
+        obs, _, terminated, truncated, info = env.step(action)
         done = terminated or truncated
+        trace.append({"action": [round(float(v), 5) for v in action], "planner_status": str(info["planner_status"]),
+                      "position_error_m": round(float(info["position_error"]), 5), "attempts": int(info["attempts"]),
+                      "action_clipped": bool(info["action_clipped"]), "task_state": info["task_state"]})
         if record:
             frames.append(env.render())
     if record and out is not None:
@@ -81,7 +88,8 @@ def run_episode(policy: SugarPolicy, env, task_id: str, episode_seed: int, varia
                     f"{task_id} seed {episode_seed}: {info['instruction']} -> "
                     f"{'success' if info['success'] else 'failure'}")
     return {"seed": episode_seed, "variation": variation, "success": bool(info["success"]),
-            "keysteps": int(obs["keystep"][0]), "final_gripper_pose": [float(v) for v in obs["gripper_pose"]]}
+            "keysteps": int(obs["keystep"][0]), "final_gripper_pose": [float(v) for v in obs["gripper_pose"]],
+            "trace": trace}
 
 
 def task_report(policy: SugarPolicy, task_id: str, variations: list[int], results: list[dict], commit: str,

@@ -120,6 +120,11 @@ def test_eval_writes_per_task_json_and_a_picture(demos, tmp_path, capsys):
     report = json.loads((tmp_path / "run" / "eval" / f"{TASK}.json").read_text())
     assert report["episodes"] == 2 and report["seeds"] == [200, 201] and 0 <= report["ci95"][0] <= report["ci95"][1]
     assert report["step"] == 2 and len(report["results"]) == 2
+    for episode in report["results"]:  # one trace entry per keystep; the last one's task state is the episode's
+        trace = episode["trace"]
+        assert len(trace) == episode["keysteps"] >= 1 and trace[-1]["task_state"]["success"] == episode["success"]
+        assert all(len(t["action"]) == 8 and t["position_error_m"] >= 0 and t["attempts"] >= 1 for t in trace)
+        assert isinstance(trace[0]["task_state"]["distance"], float)  # ReachTarget's own condition, a plain float
     assert (tmp_path / "run" / "eval" / f"{TASK}_seed200.png").exists()
     assert "95% CI" in capsys.readouterr().out
 
