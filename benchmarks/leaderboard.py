@@ -257,16 +257,17 @@ def short(task: str) -> str:
     return task.removeprefix("Sugar").removesuffix("-v0")
 
 
-def markdown(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...],
+def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], tasks: tuple[str, ...],
              differences: dict[str, dict], config: LeaderboardConfig) -> str:
     rate = {(r["arm"], r["seed"], r["task"]): 100 * r["successes"] / r["episodes"] for r in rows}
     header = "| arm | mean | " + " | ".join(short(t) for t in tasks) + " |"
+    starts = [f"{arm.name}: " + ("no init" if arm.init is None else arm.init)
+              + (f" without {', '.join(arm.skip)}" if arm.skip else "") for arm in board_arms]
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
              f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
+             "Arms (the weights each starts from): " + "; ".join(starts) + ".", "",
              header, "|---|---|" + "---|" * len(tasks)]
-    starts = [f"{arm.name}: " + ("no init" if arm.init is None else arm.init)
-              + (f" without {', '.join(arm.skip)}" if arm.skip else "") for arm in config.arms()]
-    lines[1:1] = ["", "Arms (the weights each starts from): " + "; ".join(starts) + "."]
+    arms = [arm.name for arm in board_arms]
     for arm in arms:
         per_task = [[rate[(arm, s, t)] for s in seeds] for t in tasks]
         means = [float(np.mean([rate[(arm, s, t)] for t in tasks])) for s in seeds]
@@ -387,7 +388,7 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
                "commit": git_commit(), "runs": rows, "timings": timings,
                "differences": {arm: {t: list(v) for t, v in d.items()} for arm, d in differences.items()}}
     write_json_atomic(out / "results.json", results)
-    text = markdown(rows, names, seeds, tasks, differences, config)
+    text = markdown(rows, arms, seeds, tasks, differences, config)
     tmp = out / ".leaderboard.md.tmp"
     tmp.write_text(text)
     tmp.replace(out / "leaderboard.md")
