@@ -51,7 +51,8 @@ def refuse_other_recipe(config: TrainConfig) -> None:
 def train_run(config: TrainConfig) -> dict:
     """Train ``config`` once: a finished run is reused, an unfinished one resumed, one made with another recipe
     refused. Returns ``train_report.json`` of the run's folder: minutes and steps of the last (or only) training
-    call, and the step it resumed from (None: trained from the start in one call)."""
+    call, the step it resumed from (None: trained from the start in one call), and ``run_train_minutes``, the
+    run's own training time over all its segments (``RunLayout.training_seconds``, whoever trained them)."""
     refuse_other_recipe(config)
     run_dir = Path(config.out)
     report_file = run_dir.parent / TRAIN_REPORT
@@ -61,8 +62,10 @@ def train_run(config: TrainConfig) -> dict:
         latest = layout.latest() if layout.config.exists() else None
         resumed_from = None if latest is None else SugarPolicy.from_pretrained(latest).step
         step = SugarPolicy.from_pretrained(train(config, resume=latest is not None)).step
+        seconds = layout.training_seconds()
         write_json_atomic(report_file, {"train_minutes": (time.perf_counter() - start) / 60, "train_steps": step,
-                                        "resumed_from_step": resumed_from})
+                                        "resumed_from_step": resumed_from,
+                                        "run_train_minutes": None if seconds is None else seconds / 60})
     return json.loads(report_file.read_text())
 
 

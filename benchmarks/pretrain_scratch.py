@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -97,7 +96,13 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=500, help="held-out samples per corpus")
     parser.add_argument("--grasp-objects", type=int, default=50)
     parser.add_argument("--tasks", nargs="+", default=list(SCRATCH), choices=list(SCRATCH))
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads (default: torch's choice)")
     args = parser.parse_args()
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     base = replace(pretrained_config(args.pretrained), data=str(Path(args.data).resolve()))
@@ -119,10 +124,9 @@ def main() -> None:
     evaluate("pretrained", args.pretrained, args.grasp_objects)
     for task in args.tasks:
         config = scratch_config(base, task, counts, out / f"scratch-{task}")
-        start = time.perf_counter()
         checkpoint = train_once(config)
-        seconds[task] = round(time.perf_counter() - start, 1)
-        print(f"scratch {task}: {config.trainer.steps} steps, {seconds[task]} s, {checkpoint}")
+        seconds[task] = RunLayout(config.out).training_seconds()  # the run's own time, also when trained earlier
+        print(f"scratch {task}: {config.trainer.steps} steps, {seconds[task]:.0f} s of training, {checkpoint}")
         evaluate(f"scratch-{task}", str(checkpoint), args.grasp_objects if task == "grasps" else 0)
         # a scratch model is scored only on the task it trained
         results[f"scratch-{task}"] = {task: results[f"scratch-{task}"][task]}

@@ -364,7 +364,9 @@ class MetricsLogger:
     different tasks).
 
     ``metric_names`` None: the columns are the first row's keys (a validation file). Resuming from step S drops
-    the rows (and TensorBoard points) logged after S by the interrupted run, which the resumed run logs again."""
+    the rows (and TensorBoard points) logged after S by the interrupted run, which the resumed run logs again.
+    ``seconds`` is the run's training time over all its segments: a resumed run counts on from the last kept row
+    (the work an interruption lost is not counted), so the last row says how long the run took to reach its step."""
 
     def __init__(self, layout: RunLayout, metric_names: tuple[str, ...] | None, enabled: bool,
                  resume_step: int | None = None, file_name: str | None = None, tag: str = "train"):
@@ -372,6 +374,8 @@ class MetricsLogger:
         self.path = layout.metrics if file_name is None else layout.root / file_name
         self.columns = None if metric_names is None else ("step", *metric_names, "grad_norm", "lr", "seconds")
         self.start = time.perf_counter()
+        self.offset = 0.0
+        """Seconds the segments before this one took (from the last kept row)."""
         self.sums: dict[str, float] = {}
         self.counts: dict[str, int] = {}
         self._csv_handle = None
@@ -386,6 +390,8 @@ class MetricsLogger:
             if rows and self.columns is None:
                 self.columns = tuple(rows[0])
             self._kept = [row for row in rows[1:] if row and int(row[0]) <= resume_step]
+            if self._kept and self.columns[-1] == "seconds":
+                self.offset = float(self._kept[-1][-1])
         if self.columns is not None:
             self._open()
         purge = None if resume_step is None else resume_step + 1
@@ -414,7 +420,7 @@ class MetricsLogger:
         if self.columns is None:
             self.columns = ("step", *means, "seconds")
             self._open()
-        seconds = time.perf_counter() - self.start
+        seconds = self.offset + time.perf_counter() - self.start
         cells = [f"{means[c]:.6g}" if c in means else "" for c in self.columns[1:-1]]
         self._csv.writerow([step, *cells, f"{seconds:.2f}"])
         self._csv_handle.flush()

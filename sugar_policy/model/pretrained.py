@@ -81,6 +81,16 @@ class RunLayout:
             raise FileNotFoundError(f"{pointer} names {path.name}, which is not a complete checkpoint")
         return path
 
+    def training_seconds(self) -> float | None:
+        """Training time over all segments to the last logged step (``metrics.csv``'s last ``seconds``), or None
+        before the first row."""
+        if not self.metrics.exists():
+            return None
+        header, *rows = self.metrics.read_text().splitlines() or [""]
+        if not rows or header.split(",")[-1] != "seconds":
+            return None
+        return float(rows[-1].rsplit(",", 1)[-1])
+
     def mark_latest(self, step_dir: Path) -> None:
         """Point ``checkpoints/latest`` at ``step_dir`` (atomically: a reader sees the old or the new name)."""
         tmp = self.checkpoints / ".latest.tmp"

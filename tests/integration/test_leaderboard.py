@@ -8,6 +8,7 @@ import pytest
 pytest.importorskip("sapien")
 
 from benchmarks.leaderboard import LeaderboardConfig, paired_bootstrap, run_leaderboard  # noqa: E402
+from sugar_policy.model.pretrained import RunLayout  # noqa: E402
 from sugar_policy.pretrain.run import PretrainConfig, pretrain  # noqa: E402
 from sugar_policy.trainer import OptimConfig, TrainerConfig  # noqa: E402
 from tests.unit.pretrain_corpus import write_pretrain_corpus  # noqa: E402
@@ -42,6 +43,8 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
     assert (board / "leaderboard.png").stat().st_size > 1000
     assert json.loads((board / "results.json").read_text())["differences"]["pretrained"]["mean"]
     report = (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text()
+    seconds = RunLayout(board / "runs" / "scratch" / "seed_0" / "run").training_seconds()
+    assert json.loads(report)["run_train_minutes"] == pytest.approx(seconds / 60) and seconds > 0
     run_leaderboard(config)  # finished: nothing retrained
     assert (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text() == report
     with pytest.raises(SystemExit, match="another recipe"):

@@ -79,3 +79,23 @@ def test_resuming_drops_the_rows_logged_after_the_checkpoint(demos, tmp_path):
     layout.mark_latest(layout.step_dir(4))
     train(config(demos, run, steps=6, save_every=4), resume=True)
     assert logged_steps(run) == [1, 2, 3, 4, 5, 6]
+
+
+def test_seconds_count_on_across_a_resume_and_give_the_run_time(demos, tmp_path):
+    run = tmp_path / "run"
+    train(config(demos, run, steps=6, save_every=4))
+    layout = RunLayout(run)
+    shutil.rmtree(layout.step_dir(6))
+    layout.mark_latest(layout.step_dir(4))
+    with open(layout.metrics, newline="") as handle:
+        rows = list(csv.reader(handle))
+    rows[4][-1] = "1000.00"  # step 4: as if the first segment had taken 1000 s to get there
+    with open(layout.metrics, "w", newline="") as handle:
+        csv.writer(handle).writerows(rows)
+    train(config(demos, run, steps=6, save_every=4), resume=True)
+    with open(layout.metrics, newline="") as handle:
+        seconds = [float(row["seconds"]) for row in csv.DictReader(handle)]
+    assert seconds[3] == 1000.0
+    assert 1000.0 < seconds[4] <= seconds[5] < 1000.0 + 600
+    assert layout.training_seconds() == seconds[5]
+    assert RunLayout(tmp_path / "none").training_seconds() is None
