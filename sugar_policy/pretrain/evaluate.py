@@ -10,7 +10,9 @@ on, seeds never used in training).
 - **grasps** (``heldout-single``, simulator): per object, the ``grasps_per_object`` points with the highest grasp
   logits give grasp poses, each tried in a simulated close-and-lift (``sugar_envs.scenes.grasp_check``); the
   same number of grasps drawn at random from the object's antipodal library is the baseline. Both open the
-  gripper fully (the model predicts no width).
+  gripper fully (the model predicts no width). Beside them, for each predicted grasp, the library grasp nearest
+  to its position: the median distance to it and its lift rate, which say whether the predictions miss by place
+  (the nearest library grasps lift, the predictions do not) or pick places where grasps are hard.
 
 Metric definitions: ``sugar_policy.pretrain.metrics``. The JSON has the top-level keys ``recognition``,
 ``grounding``, ``instances`` and ``grasps`` (metric name -> value, fractions in [0, 1]) and ``meta``.
@@ -158,9 +160,17 @@ def predicted_grasps(model, sample: dict, grouping: GroupingSpec, count: int, de
     return poses
 
 
+def nearest_by_position(pose: np.ndarray, library: np.ndarray) -> tuple[int, float]:
+    """(index, distance in m) of the grasp of ``library`` (L, 4, 4) whose position is nearest to ``pose``'s."""
+    distances = np.linalg.norm(library[:, :3, 3] - pose[:3, 3], axis=1)
+    index = int(distances.argmin())
+    return index, float(distances[index])
+
+
 def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config: PretrainEvalConfig,
                      device) -> dict:
-    """Lift rates of the predicted grasps and of random antipodal library grasps on held-out single objects."""
+    """Lift rates of the predicted grasps, of random antipodal library grasps and of the library grasps nearest
+    to the predicted ones, on held-out single objects."""
     from sugar_envs.scenes.catalogue import load_catalogue
     from sugar_envs.scenes.generate import library_seed, object_mesh, pose_matrix
     from sugar_envs.scenes.grasp_check import lift_trial
@@ -169,7 +179,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     catalogue = load_catalogue(single.info["options"]["catalogue"]).by_key()
     library_size = int(single.info["options"]["grasp_library_size"])
     rng = np.random.default_rng(VALIDATION_SEED)
-    predicted, random_lifts, objects = [], [], 0
+    predicted, random_lifts, nearest_lifts, distances, objects = [], [], [], [], 0
     count = config.grasps_per_object
     for i in tqdm(range(min(config.grasp_objects, len(single))), desc="grasp lift tests", unit="object"):
         sample = single.sample(i)
@@ -181,12 +191,22 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
         library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key))
         picks = rng.choice(len(library), size=min(count, len(library)), replace=False) if len(library) else []
         for pose in world:
-            predicted.append(lift_trial(obj, to_object @ pose, PANDA_MAX_OPENING).lifted)
+            local = to_object @ pose
+            predicted.append(lift_trial(obj, local, PANDA_MAX_OPENING).lifted)
+            if len(library):
+                index, distance = nearest_by_position(local, library.poses.astype(np.float64))
+                nearest_lifts.append(lift_trial(obj, library.poses[index].astype(np.float64),
+                                                PANDA_MAX_OPENING).lifted)
+                distances.append(distance)
         for j in picks:
             random_lifts.append(lift_trial(obj, library.poses[j].astype(np.float64), PANDA_MAX_OPENING).lifted)
         objects += 1
-    return {"predicted_lift_rate": float(np.mean(predicted)) if predicted else float("nan"),
-            "random_lift_rate": float(np.mean(random_lifts)) if random_lifts else float("nan"),
+    def rate(lifts: list[bool]) -> float:
+        return float(np.mean(lifts)) if lifts else float("nan")
+
+    return {"predicted_lift_rate": rate(predicted), "random_lift_rate": rate(random_lifts),
+            "nearest_library_lift_rate": rate(nearest_lifts),
+            "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
             "objects": objects, "predicted_trials": len(predicted), "random_trials": len(random_lifts)}
 
 

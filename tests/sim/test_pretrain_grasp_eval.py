@@ -1,0 +1,42 @@
+"""``pretrain-eval``'s grasp test in the simulator: the shipped checkpoint's predicted grasps, random library grasps
+and the library grasps nearest to the predicted ones, each tried in a close-and-lift on generated single objects."""
+
+import numpy as np
+import pytest
+
+from sugar_envs.scenes.corpus import generate_corpus
+from sugar_envs.scenes.generate import SceneOptions
+from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec
+from sugar_policy.pretrain.evaluate import PretrainEvalConfig, grasp_lift_rates, nearest_by_position
+from sugar_policy.pretrain.run import load_pretrained_model
+
+pytestmark = pytest.mark.sim
+
+
+def test_nearest_library_grasp_by_position_matches_a_loop():
+    rng = np.random.default_rng(0)
+    library = np.tile(np.eye(4), (7, 1, 1))
+    library[:, :3, 3] = rng.normal(size=(7, 3))
+    pose = np.eye(4)
+    pose[:3, 3] = rng.normal(size=3)
+    index, distance = nearest_by_position(pose, library)
+    loop = [float(np.sqrt(((library[j, :3, 3] - pose[:3, 3]) ** 2).sum())) for j in range(7)]
+    assert index == int(np.argmin(loop)) and distance == pytest.approx(min(loop))
+    assert nearest_by_position(library[3], library) == (3, 0.0)
+
+
+def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
+    root = tmp_path / "heldout-single"
+    generate_corpus(root, SceneOptions(kind="single", catalogue="primitives", grasp_library_size=40), seed=5,
+                    count=2, shard_size=2, grasp_cache=tmp_path / "grasps", progress=False)
+    model = load_pretrained_model("sugar-cpu")
+    mc = model.config
+    config = PretrainEvalConfig(checkpoint="sugar-cpu", data=str(tmp_path), out=str(tmp_path / "e.json"),
+                                grasp_objects=2, grasps_per_object=3, device="cpu")
+    rates = grasp_lift_rates(model, CorpusArrays(root), GroupingSpec(mc.num_points, mc.num_groups, mc.group_size),
+                             config, "cpu")
+    assert rates["objects"] == 2 and rates["predicted_trials"] == 6 and rates["random_trials"] == 6
+    for name in ("predicted_lift_rate", "random_lift_rate", "nearest_library_lift_rate"):
+        assert 0 <= rates[name] <= 1
+    assert rates["random_lift_rate"] > 0  # most antipodal library grasps lift (0.82 on the default held-out split)
+    assert 0 <= rates["nearest_library_distance_cm"] < 20
