@@ -1,8 +1,11 @@
 """``sugar-bc eval --workers W`` against ``--workers 1``: wall time of the whole command (start-up included, as a
-user sees it) on every task, an untrained ``cpu`` policy, alternating the order over ``--rounds``; medians, the
-speed-up, and whether every episode's result is the same. Prints a table and writes JSON.
+user sees it) on every task, an untrained ``cpu`` policy or ``--checkpoint RUN``, alternating the order over
+``--rounds``; medians, the speed-up, and whether every episode's result is the same. Prints a table and writes
+JSON. An untrained policy's episodes are short (most end at a failed keystep), so start-up weighs more than in a
+trained policy's evaluation.
 
-    python benchmarks/eval_workers.py [--episodes 10] [--workers 2] [--rounds 2] [--out outputs/bench/eval_workers.json]
+    python benchmarks/eval_workers.py [--checkpoint RUN] [--episodes 10] [--workers 2] [--rounds 2]
+        [--out outputs/bench/eval_workers.json]
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10, help="episodes per task")
     parser.add_argument("--workers", type=int, default=2, help="the parallel setting compared with 1")
     parser.add_argument("--rounds", type=int, default=2, help="runs of each setting, order alternating")
+    parser.add_argument("--checkpoint", default=None, help="a trained run or saved policy (default: untrained)")
     parser.add_argument("--out", default="outputs/bench/eval_workers.json")
     args = parser.parse_args()
     if args.episodes < 1 or args.workers < 2 or args.rounds < 1:
@@ -55,8 +59,9 @@ def main() -> None:
     seconds: dict[int, list[float]] = {1: [], args.workers: []}
     identical = True
     with tempfile.TemporaryDirectory() as tmp:
-        policy = Path(tmp) / "policy"
-        save_untrained_policy(policy)
+        policy = Path(args.checkpoint) if args.checkpoint else Path(tmp) / "policy"
+        if args.checkpoint is None:
+            save_untrained_policy(policy)
         reference = None
         for round_index in range(args.rounds):
             order = (1, args.workers) if round_index % 2 == 0 else (args.workers, 1)
@@ -73,7 +78,8 @@ def main() -> None:
     for workers, values in seconds.items():
         print(f"{workers:>7} {medians[workers]:>9.1f} {', '.join(f'{v:.1f}' for v in values):>20}")
     print(f"speed-up {speedup:.2f}x; identical per-episode results: {identical}")
-    report = {"episodes_per_task": args.episodes, "seconds": {str(w): v for w, v in seconds.items()},
+    report = {"checkpoint": args.checkpoint or "untrained", "episodes_per_task": args.episodes,
+              "seconds": {str(w): v for w, v in seconds.items()},
               "median_seconds": {str(w): m for w, m in medians.items()}, "speedup": speedup, "identical": identical}
     print(f"wrote {write_json_atomic(Path(args.out), report)}")
 
