@@ -25,7 +25,7 @@ from sugar_envs.files import write_json_atomic
 from sugar_policy.model.pretrained import RunLayout
 from sugar_policy.pretrain.data import KINDS, interleave
 from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained
-from sugar_policy.pretrain.objective import PretrainLossConfig
+from sugar_policy.pretrain.objective import TASK_NAMES, PretrainLossConfig
 from sugar_policy.pretrain.run import PretrainConfig, pretrain
 
 SCRATCH = {  # task of pretrain-eval -> (loss trained alone, kinds of batch it trains on)
@@ -60,7 +60,7 @@ def kind_counts(config: PretrainConfig, steps: int) -> dict[str, int]:
 
 def scratch_config(base: PretrainConfig, task: str, counts: dict[str, int], out: Path) -> PretrainConfig:
     loss_name, kinds = SCRATCH[task]
-    weights = {name: (1.0 if name == loss_name else 0.0) for name in ("mpm", "cml", "ins", "reg", "gps")}
+    weights = {name: (1.0 if name == loss_name else 0.0) for name in TASK_NAMES}
     steps = sum(counts[k] for k in kinds)
     mix = tuple(base.mix[i] if kind in kinds else 0 for i, kind in enumerate(KINDS))
     stage1 = min(base.stage1_steps, counts["single"]) if "single" in kinds else 0

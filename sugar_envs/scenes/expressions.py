@@ -8,6 +8,9 @@ The grammar (every expression is one of these; ``NOUN`` is a category name or ``
 - relations to a landmark that an attribute expression names uniquely:
   ``the NOUN left of|right of|in front of|behind LANDMARK``.
 
+Places (``place_expressions``) name a point in free space instead of an object:
+``the place left of|right of|in front of|behind LANDMARK``.
+
 The robot stands behind the table at ``ROBOT_BASE_POSITION`` and faces +x, so its left is +y and "in front of" a
 landmark means nearer the robot (smaller x). Extremes and relations need a clear margin, so that a person looking
 at the scene would agree: an extreme must beat the runner-up by ``SIZE_RATIO`` or ``POSITION_MARGIN``, and a
@@ -33,6 +36,10 @@ SIZE_WORDS = ("largest", "smallest", "tallest")
 SIDE_WORDS = ("leftmost", "rightmost")
 DISTANCE_WORDS = ("closest to", "farthest from")
 RELATIONS = ("left of", "right of", "in front of", "behind")
+PLACE_DIRECTIONS = {"left of": (0.0, 1.0), "right of": (0.0, -1.0), "in front of": (-1.0, 0.0), "behind": (1.0, 0.0)}
+"""Unit (x, y) step from a landmark to the place a phrase names, in the robot's frame."""
+PLACE_GAP = 0.05
+"""Metres between a landmark's bounding box and the place beside it."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +155,24 @@ def referring_expressions(objects: list[SceneObject]) -> list[tuple[str, int]]:
                 matching = [o for o in group if holds(relation, o, landmark)]
                 if len(matching) == 1 and matching[0].instance_id in visible:
                     found.append((f"the {noun} {relation} {landmark_name}", matching[0].instance_id))
+    return found
+
+
+def place_expressions(objects: list[SceneObject]) -> list[tuple[str, tuple[float, float, float], int]]:
+    """Phrases naming a point in free space beside a visible landmark that an attribute expression names uniquely,
+    as (text, world point, landmark's instance id), in a fixed order. ``the place left of|right of|in front
+    of|behind LANDMARK`` is ``PLACE_GAP`` beyond the landmark's bounding box on that side, at the height of its
+    centre."""
+    names = attribute_names(objects)
+    found = []
+    for landmark in objects:
+        if not (landmark.visible and names[landmark.instance_id]):
+            continue
+        x, y, z = landmark.position
+        for relation, (dx, dy) in PLACE_DIRECTIONS.items():
+            reach = (abs(dx) * landmark.extents[0] + abs(dy) * landmark.extents[1]) / 2 + PLACE_GAP
+            found.append((f"the place {relation} {names[landmark.instance_id][0]}",
+                          (float(x + dx * reach), float(y + dy * reach), float(z)), landmark.instance_id))
     return found
 
 

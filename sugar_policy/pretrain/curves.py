@@ -12,6 +12,8 @@ LOSS_PANELS = (("mpm", "masked points (Chamfer + colour)"), ("cml", "cross-modal
 VALIDATION_PANELS = (("single_mpm_xyz", "val: Chamfer xyz, single"), ("recognition_top1", "val: recognition top-1"),
                      ("instances_iou", "val: instance mIoU"), ("grounding_acc_50", "val: grounding Acc@0.5"),
                      ("grasp_precision_at_10", "val: grasp precision@10"))
+PLACE_PANELS = (("pla", "places (distance)"), ("place_error_cm", "val: place error (cm)"))
+"""A sixth column where the run grounds places."""
 
 
 def read_columns(path: Path) -> dict[str, list[tuple[int, float]]]:
@@ -47,8 +49,11 @@ def plot_curves(run: str | Path) -> Path:
     run = Path(run)
     losses, validation = read_columns(run / "metrics.csv"), read_columns(run / "validation.csv")
     stage2 = stage2_start(run)
-    figure, axes = plt.subplots(2, len(LOSS_PANELS), figsize=(4 * len(LOSS_PANELS), 6.5), squeeze=False)
-    for column, ((loss, loss_title), (metric, metric_title)) in enumerate(zip(LOSS_PANELS, VALIDATION_PANELS,
+    loss_panels, validation_panels = LOSS_PANELS, VALIDATION_PANELS
+    if "pla" in losses:
+        loss_panels, validation_panels = (*LOSS_PANELS, PLACE_PANELS[0]), (*VALIDATION_PANELS, PLACE_PANELS[1])
+    figure, axes = plt.subplots(2, len(loss_panels), figsize=(4 * len(loss_panels), 6.5), squeeze=False)
+    for column, ((loss, loss_title), (metric, metric_title)) in enumerate(zip(loss_panels, validation_panels,
                                                                               strict=True)):
         for axis, series, title in ((axes[0, column], losses.get(loss, []), loss_title),
                                     (axes[1, column], validation.get(metric, []), metric_title)):

@@ -8,7 +8,8 @@ A pre-training corpus folder (``scripts/make_corpus.sh``) holds sub-corpora made
 Each batch is of one *kind* (``KINDS``), which decides its tasks (``TASKS_OF``):
 
 - ``single``: single objects; masked point modelling + cross-modal learning (teacher: a description);
-- ``multi``: multi-object scenes; masked points, cross-modal (teacher: the caption), instances, grounding;
+- ``multi``: multi-object scenes; masked points, cross-modal (teacher: the caption), instances, grounding, and
+  place grounding where the run asks for it (``places_per_scene``: phrases that name a point beside an object);
 - ``grasp``: multi-object scenes with their grasp labels; grasp pose synthesis.
 
 ``KindBatchSampler`` lays the kinds out over the steps: stage 1 (the first ``stage1_steps``) single objects only,
@@ -26,13 +27,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, SceneObject, place_expressions
 from sugar_envs.scenes.shards import SHARD_DIR, CorpusError, _open_shard, read_corpus_info, shard_path
 from sugar_policy.model.grouping import group_cloud
-from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
+from sugar_policy.pretrain.batch import PreparedSample, SamplePrepConfig, prepare_sample
 from sugar_policy.pretrain.text_bank import TextBank
 
 KINDS = ("single", "multi", "grasp")
-TASKS_OF = {"single": ("mpm", "cml"), "multi": ("mpm", "cml", "ins", "reg"), "grasp": ("gps",)}
+TASKS_OF = {"single": ("mpm", "cml"), "multi": ("mpm", "cml", "ins", "reg", "pla"), "grasp": ("gps",)}
 SOURCE_OF = {"single": "single", "multi": "multi", "grasp": "multi"}
 """Which sub-corpus each kind of batch draws from."""
 
@@ -85,15 +87,24 @@ class CorpusArrays:
         return {"points": self.points[i].astype(np.float32), "instance_id": self.instance_id[i].astype(np.int64),
                 "grasps": {"valid": valid, "pose": pose}, **self.meta[i]}
 
-    def strings(self) -> tuple[set[str], set[str]]:
-        """(teacher strings: descriptions and captions, expressions) of every sample."""
+    def places(self, i: int) -> list[tuple[str, tuple[float, float, float], int]]:
+        """Sample ``i``'s place phrases (``place_expressions`` of its objects as the metadata records them)."""
+        objects = [SceneObject(o["instance_id"], o["category"], o["colour"], tuple(o["extents"]),
+                               tuple(o["position"]), o["num_points"]) for o in self.meta[i]["objects"]]
+        return place_expressions(objects)
+
+    def strings(self, places: bool = False) -> tuple[set[str], set[str]]:
+        """(teacher strings: descriptions and captions, expressions, with the place phrases if ``places``) of every
+        sample."""
         sentences, expressions = set(), set()
-        for meta in self.meta:
+        for i, meta in enumerate(self.meta):
             sentences.add(meta["caption"])
             for obj in meta["objects"]:
                 sentences.update(obj["descriptions"])
                 sentences.add(obj["description"])
             expressions.update(text for text, _ in meta["expressions"])
+            if places and meta["kind"] == "multi":
+                expressions.update(text for text, _, _ in self.places(i))
         return sentences, expressions
 
 
@@ -118,13 +129,14 @@ class PretrainDataset(Dataset):
     """Global index ``k`` over the kinds: [single samples | multi samples | multi samples as grasp batches].
 
     Item ``k`` is one prepared sample (a dict of numpy arrays and strings); its random draws (plane kept or not,
-    rotation, the description and the expression) come from (seed, epoch, k), so an epoch is repeatable."""
+    rotation, the description, the expressions and the places) come from (seed, epoch, k), so an epoch is
+    repeatable."""
 
     def __init__(self, corpora: dict[str, CorpusArrays], bank: TextBank, grouping: GroupingSpec,
                  prep: SamplePrepConfig, seed: int, min_instance_points: int = 32, deterministic: bool = False,
-                 expressions_per_scene: int = 1):
+                 expressions_per_scene: int = 1, places_per_scene: int = 0):
         self.corpora, self.bank, self.grouping, self.prep = corpora, bank, grouping, prep
-        self.expressions_per_scene = expressions_per_scene
+        self.expressions_per_scene, self.places_per_scene = expressions_per_scene, places_per_scene
         self.seed, self.min_instance_points, self.deterministic = seed, min_instance_points, deterministic
         self.epoch = 0
         self.offsets, start = {}, 0
@@ -160,7 +172,8 @@ class PretrainDataset(Dataset):
         prepared = prepare_sample(raw, self.prep, rng)
         centre_idx, group_idx = group_cloud(prepared.points[:, :3].astype(np.float64), self.grouping.num_groups,
                                             self.grouping.group_size)
-        item = {"kind": kind, "points": prepared.points, "centre_idx": centre_idx, "group_idx": group_idx}
+        item = {"kind": kind, "points": prepared.points, "centre_idx": centre_idx, "group_idx": group_idx,
+                "radius": prepared.radius}
         if kind == "grasp":
             item.update(grasp_valid=prepared.grasp_valid, grasp_pose=prepared.grasp_pose)
             return item
@@ -174,6 +187,8 @@ class PretrainDataset(Dataset):
         item["teacher"] = self.bank.sentence(raw["caption"])
         item.update(self._instances(raw, prepared.instance_id, prepared.plane_kept))
         item.update(self._expression(raw, prepared.instance_id, rng))
+        if self.places_per_scene:
+            item.update(self._places(self.corpora["multi"].places(i), prepared, rng))
         return item
 
     def _instances(self, raw: dict, instance_id: np.ndarray, plane_kept: bool) -> dict:
@@ -197,6 +212,18 @@ class PretrainDataset(Dataset):
         return {"expressions": [text for text, _ in picked],
                 "expression_tokens": [self.bank.expression(text) for text, _ in picked],
                 "expression_targets": [instance_id == target for _, target in picked]}
+
+
+    def _places(self, places: list, prepared: PreparedSample, rng: np.random.Generator) -> dict:
+        """``places_per_scene`` distinct place phrases whose landmarks have >= ``MIN_VISIBLE_POINTS`` in the cloud,
+        with their points in the network's frame (fewer where the scene has fewer)."""
+        counts = np.bincount(prepared.instance_id, minlength=256)
+        choices = [(text, point) for text, point, landmark in places if counts[landmark] >= MIN_VISIBLE_POINTS]
+        count = min(self.places_per_scene, len(choices))
+        picked = [choices[int(i)] for i in rng.choice(len(choices), size=count, replace=False)] if count else []
+        return {"place_tokens": [self.bank.expression(text) for text, _ in picked],
+                "place_targets": [((prepared.rotation @ np.asarray(point)) - prepared.centre) / prepared.radius
+                                  for _, point in picked]}
 
 
 class KindBatchSampler(Sampler[list[int]]):
@@ -293,6 +320,16 @@ class PretrainBatch:
     """(B, E, N) bool: the points of each referred object."""
     expression_valid: torch.Tensor | None = None
     """(B, E) bool: the slot holds an expression."""
+    place_tokens: torch.Tensor | None = None
+    """(B, P, L, Dt) token states of P place phrases per cloud (zeros in empty slots); None: no place task."""
+    place_padding: torch.Tensor | None = None
+    """(B, P, L) True = padding."""
+    place_target: torch.Tensor | None = None
+    """(B, P, 3) each phrase's point in the normalised frame."""
+    place_valid: torch.Tensor | None = None
+    """(B, P) bool: the slot holds a phrase."""
+    radius: torch.Tensor | None = None
+    """(B,) normalisation radius of each cloud (m): distances in metres for the place metric."""
     grasp_valid: torch.Tensor | None = None
     """(B, N) bool: the point has a grasp."""
     grasp_pose: torch.Tensor | None = None
@@ -335,21 +372,36 @@ class PretrainBatch:
         if kind == "multi":
             batch.instance_masks = [torch.as_tensor(item["instance_masks"]) for item in items]
             batch.instance_features = [item["instance_features"] for item in items]
-            slots = max(1, max(len(item["expressions"]) for item in items))
-            states = [state for item in items for state in item["expression_tokens"]]
-            dim = states[0].shape[-1] if states else 1
-            length = max((len(state) for state in states), default=1)
-            b, n = len(items), batch.points.shape[1]
-            batch.expression_tokens = torch.zeros(b, slots, length, dim)
-            batch.expression_padding = torch.ones(b, slots, length, dtype=torch.bool)
-            batch.expression_padding[:, :, 0] = False  # one unpadded (zero) token keeps an empty slot's attention
-            batch.expression_target = torch.zeros(b, slots, n, dtype=torch.bool)
-            batch.expression_valid = torch.zeros(b, slots, dtype=torch.bool)
-            for i, item in enumerate(items):
-                for e, (state, target) in enumerate(zip(item["expression_tokens"], item["expression_targets"],
-                                                        strict=True)):
-                    batch.expression_tokens[i, e, : len(state)] = state
-                    batch.expression_padding[i, e, : len(state)] = False
-                    batch.expression_target[i, e] = torch.as_tensor(target)
-                    batch.expression_valid[i, e] = True
+            targets = [[torch.as_tensor(t) for t in item["expression_targets"]] for item in items]
+            (batch.expression_tokens, batch.expression_padding, batch.expression_target,
+             batch.expression_valid) = pad_phrases([item["expression_tokens"] for item in items], targets,
+                                                   torch.zeros(batch.points.shape[1], dtype=torch.bool))
+            if "place_tokens" in items[0]:
+                targets = [[torch.as_tensor(t, dtype=torch.float32) for t in item["place_targets"]] for item in items]
+                batch.place_tokens, batch.place_padding, batch.place_target, batch.place_valid = pad_phrases(
+                    [item["place_tokens"] for item in items], targets, torch.zeros(3))
+                batch.radius = torch.tensor([item["radius"] for item in items], dtype=torch.float32)
         return batch
+
+
+def pad_phrases(tokens: list[list[torch.Tensor]], targets: list[list[torch.Tensor]], empty: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per cloud a list of phrases' token states (L_i, Dt) and targets -> (B, E, L, Dt) tokens, (B, E, L) padding
+    (True = pad), (B, E, *target) targets (``empty`` in empty slots) and (B, E) valid slots."""
+    b = len(tokens)
+    slots = max(1, max(len(row) for row in tokens))
+    states = [state for row in tokens for state in row]
+    dim = states[0].shape[-1] if states else 1
+    length = max((len(state) for state in states), default=1)
+    out = torch.zeros(b, slots, length, dim)
+    padding = torch.ones(b, slots, length, dtype=torch.bool)
+    padding[:, :, 0] = False  # one unpadded (zero) token keeps an empty slot's attention defined
+    target = empty.expand(b, slots, *empty.shape).clone()
+    valid = torch.zeros(b, slots, dtype=torch.bool)
+    for i, (row, goals) in enumerate(zip(tokens, targets, strict=True)):
+        for e, (state, goal) in enumerate(zip(row, goals, strict=True)):
+            out[i, e, : len(state)] = state
+            padding[i, e, : len(state)] = False
+            target[i, e] = goal
+            valid[i, e] = True
+    return out, padding, target, valid

@@ -6,6 +6,8 @@ on, seeds never used in training).
   and for seen categories in held-out colours, with the chance levels (1 / categories, 5 / categories);
 - **grounding** (``heldout-multi``): one referring expression per scene; IoU of the predicted mask, Acc@0.25,
   Acc@0.5;
+- **places** (``heldout-multi``, only for a model with the place head): one place phrase per scene; the located
+  point's distance from the named one (cm) and the share within 5 cm;
 - **instances** (``heldout-multi``): mean IoU of the matched object instances and AP@0.5;
 - **grasps** (``heldout-single``, simulator): per object, the ``grasps_per_object`` points with the highest grasp
   logits give grasp poses, each tried in a simulated close-and-lift (``sugar_envs.scenes.grasp_check``); the
@@ -14,8 +16,11 @@ on, seeds never used in training).
   to its position: the median distance to it and its lift rate, which say whether the predictions miss by place
   (the nearest library grasps lift, the predictions do not) or pick places where grasps are hard.
 
-Metric definitions: ``sugar_policy.pretrain.metrics``. The JSON has the top-level keys ``recognition``,
-``grounding``, ``instances`` and ``grasps`` (metric name -> value, fractions in [0, 1]) and ``meta``.
+The clouds are shown as the corpus recorded them, in the robot's frame (no rotation about the vertical): the
+expressions name the robot's left and right, which a rotated cloud no longer has. The table is kept half the time,
+as in training. Metric definitions: ``sugar_policy.pretrain.metrics``. The JSON has the top-level keys
+``recognition``, ``grounding``, ``instances`` and ``grasps`` (metric name -> value, fractions in [0, 1]), ``places``
+for a model with the place head, and ``meta``.
 """
 
 from __future__ import annotations
@@ -87,12 +92,13 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     multi = CorpusArrays(sub_corpus(config.data, "heldout-multi"))
     categories = catalogue_categories(single.root)
     prompts = [prompt_of(c) for c in categories]
-    sentences, expressions = multi.strings()
+    places = model.heads.place
+    sentences, expressions = multi.strings(places)
     bank = TextBank.build(sentences | single.strings()[0] | set(prompts), expressions, model.text_config)
     mc = model.config
     grouping = GroupingSpec(mc.num_points, mc.num_groups, mc.group_size)
-    dataset = PretrainDataset({"single": single, "multi": multi}, bank, grouping, SamplePrepConfig(),
-                              VALIDATION_SEED, deterministic=True)
+    dataset = PretrainDataset({"single": single, "multi": multi}, bank, grouping, SamplePrepConfig(rotate=False),
+                              VALIDATION_SEED, deterministic=True, places_per_scene=int(places))
     totals = MetricTotals()
     unseen = heldout_categories(single.root)
     prompt_features = torch.stack([bank.sentence(p) for p in prompts]).to(device)
@@ -126,6 +132,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                       "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),
                       "instances": totals.ap_positives},
         "grasps": grasp_lift_rates(model, single, grouping, config, device) if config.grasp_objects else {},
+        **({"places": {"error_cm": totals.mean("place_error_cm"), "acc_5cm": totals.mean("place_acc_5cm"),
+                       "phrases": len(totals.values.get("place_error_cm", []))}} if places else {}),
         "meta": {"checkpoint": str(model.source), "step": model.step, "data": str(config.data),
                  "categories": len(categories), "heldout_categories": sorted(unseen), "commit": git_commit()},
     }
@@ -212,8 +220,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
 
 def format_report(report: dict) -> str:
     lines = [f"{'task':<12} {'metric':<28} {'value':>8}"]
-    for task in ("recognition", "grounding", "instances", "grasps"):
-        for name, value in report[task].items():
+    for task in ("recognition", "grounding", "instances", "grasps", "places"):
+        for name, value in report.get(task, {}).items():
             text = f"{value:8.3f}" if isinstance(value, float) else f"{value:>8}"
             lines.append(f"{task:<12} {name:<28} {text}")
     return "\n".join(lines)

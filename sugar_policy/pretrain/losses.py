@@ -338,6 +338,14 @@ def grounding_loss(logits: torch.Tensor, target: torch.Tensor,
     return {"bce": mask_bce(logits, target, valid), "dice": dice_loss(logits, target, valid)}
 
 
+def place_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Place grounding: the mean Euclidean distance (normalised units) between predicted (B, P, 3) and target
+    (B, P, 3) points over the ``valid`` (B, P) slots (0 when none is valid). A distance, not its square, so a
+    10 cm miss weighs like the other tasks' losses instead of vanishing."""
+    distance = (pred - target).norm(dim=-1)
+    return (distance * valid).sum() / valid.sum().clamp_min(1)
+
+
 # -- grasp pose synthesis --------------------------------------------------------------------------------------
 
 

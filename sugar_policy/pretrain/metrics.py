@@ -9,7 +9,9 @@
   the object instances after Hungarian matching on IoU (0 for a missed one), and AP@0.5 over the dataset with
   predictions ranked by objectness (a prediction that covers the kept table is neither right nor wrong);
 - masked points: the xyz Chamfer distance of the reconstructed groups (normalised units);
-- grasps: the share of each cloud's 10 highest-scoring points that have a grasp label.
+- grasps: the share of each cloud's 10 highest-scoring points that have a grasp label;
+- places (where the model has the place head): the distance (cm) of the located point from the named one, and
+  the share within 5 cm.
 """
 
 from __future__ import annotations
@@ -122,6 +124,11 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
         totals.add("grounding_iou", iou)
         totals.add("grounding_acc_25", (iou >= 0.25).float())
         totals.add("grounding_acc_50", (iou >= 0.5).float())
+    if model.heads.place and batch.place_valid is not None and bool(batch.place_valid.any()):
+        error = (model.locate(encoding, batch.place_tokens, batch.place_padding) - batch.place_target).norm(dim=-1)
+        centimetres = (error * batch.radius[:, None] * 100)[batch.place_valid]
+        totals.add("place_error_cm", centimetres)
+        totals.add("place_acc_5cm", (centimetres <= 5).float())
     ins = model.instances(encoding, features)
     keep = ins.objectness_logits > 0
     for b in range(len(batch)):
@@ -187,7 +194,8 @@ class Validator:
     def __init__(self, corpora: dict[str, CorpusArrays], bank: TextBank, grouping: GroupingSpec, config, prompts,
                  batch_size: int = 16):
         self.dataset = PretrainDataset(corpora, bank, grouping, config.prep, VALIDATION_SEED,
-                                       config.min_instance_points, deterministic=True)
+                                       config.min_instance_points, deterministic=True,
+                                       places_per_scene=min(1, config.places_per_scene))
         self.count, self.batch_size = config.val_samples, batch_size
         self.prompts = prompts
         self.prompt_features = torch.stack([bank.sentence(p) for p in prompts])

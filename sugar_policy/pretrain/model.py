@@ -13,7 +13,10 @@ policy loads them from a pre-trained checkpoint by name and shape; every head he
 - instance segmentation (INS): learned object queries through the decoder; mask logits are dot products of the
   queries' mask embeddings with the per-point features, plus an objectness logit and a feature per query;
 - referring-expression grounding (REG): a [ref] token followed by the expression's text tokens; its output's dot
-  products with the per-point features are the target mask's logits.
+  products with the per-point features are the target mask's logits;
+- place grounding (PLA, not in SUGAR; only with ``PretrainHeadsConfig.place``): a [place] token followed by a
+  phrase naming a point beside an object; as the policy finds its next position, a softmax over the groups'
+  cosine similarity with its output weighs their centres, and an MLP adds an offset.
 
 Everything works in the network's normalised frame (xyz (p - c) / r, rgb * 2 - 1).
 """
@@ -24,8 +27,10 @@ from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from sugar_policy.model.config import ModelConfig
+from sugar_policy.model.policy import HEATMAP_TEMPERATURE
 from sugar_policy.model.transformer import Block, Encoding, PointEncoder, PromptDecoder, init_weights
 from sugar_policy.pretrain.losses import interpolate_features
 from sugar_policy.strict import reject_unknown_keys
@@ -43,6 +48,8 @@ class PretrainHeadsConfig:
     """Feature size of the text teacher (MiniLM sentence embeddings: 384)."""
     image_teacher_dim: int | None = None
     """Feature size of the image teacher (OpenCLIP ViT-bigG-14: 1280); None: no image head."""
+    place: bool = False
+    """A place-grounding head (set from ``PretrainConfig.places_per_scene``)."""
 
     def __post_init__(self) -> None:
         for name in ("mpm_depth", "num_queries", "text_teacher_dim"):
@@ -53,6 +60,8 @@ class PretrainHeadsConfig:
                                                    or not isinstance(self.image_teacher_dim, int)
                                                    or self.image_teacher_dim < 1):
             raise ValueError(f"image_teacher_dim must be None or an int >= 1, got {self.image_teacher_dim!r}")
+        if not isinstance(self.place, bool):
+            raise ValueError(f"place must be True or False, got {self.place!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -137,9 +146,16 @@ class SugarPretrainModel(nn.Module):
         self.ref_token = nn.Parameter(torch.zeros(1, 1, d))
         self.ref_pos = nn.Parameter(torch.zeros(1, 1, d))
         self.ref_embed = mlp(d, d, d)
+        learned = [self.text_pos, self.mask_token, self.cml_tokens, self.cml_pos, self.queries, self.query_pos,
+                   self.ref_token, self.ref_pos]
+        # place grounding
+        if self.heads.place:
+            self.place_token = nn.Parameter(torch.zeros(1, 1, d))
+            self.place_pos = nn.Parameter(torch.zeros(1, 1, d))
+            self.place_offset = mlp(2 * d, d, 3)
+            learned += [self.place_token, self.place_pos]
         self.apply(init_weights)
-        for parameter in (self.text_pos, self.mask_token, self.cml_tokens, self.cml_pos, self.queries,
-                          self.query_pos, self.ref_token, self.ref_pos):
+        for parameter in learned:
             nn.init.trunc_normal_(parameter, std=0.02)
 
     # ------------------------------------------------------------------ shared
@@ -199,38 +215,60 @@ class SugarPretrainModel(nn.Module):
         return InstancePrediction(mask_logits=mask_logits, objectness_logits=self.objectness(out)[..., 0],
                                   features=self.query_feature(out))
 
-    def ground(self, encoding: Encoding, point_features: torch.Tensor, text: torch.Tensor,
-               text_padding: torch.Tensor) -> torch.Tensor:
-        """(B, E, N) mask logits of the targets of E expressions per cloud from their text tokens (B, E, L, Dt),
-        padding (B, E, L) True = pad; the E decoder passes share the cloud's encoding."""
+    def _phrase_outputs(self, token: torch.Tensor, token_pos: torch.Tensor, encoding: Encoding, text: torch.Tensor,
+                        text_padding: torch.Tensor) -> torch.Tensor:
+        """(B, E, d): the decoder's output at ``token`` (1, 1, d) followed by each of E phrases per cloud (text
+        tokens (B, E, L, Dt), padding (B, E, L) True = pad); the E passes share the cloud's encoding."""
         b, e, length = text.shape[:3]
         if length > self.config.max_text_tokens:
-            raise ValueError(f"expression of {length} tokens exceeds max_text_tokens {self.config.max_text_tokens}")
+            raise ValueError(f"phrase of {length} tokens exceeds max_text_tokens {self.config.max_text_tokens}")
         text, text_padding = text.reshape(b * e, length, -1), text_padding.reshape(b * e, length)
-        tokens = torch.cat([self.ref_token.expand(b * e, -1, -1), self.text_proj(text)], dim=1)
-        pos = torch.cat([self.ref_pos.expand(b * e, -1, -1), self.text_pos[:, :length].expand(b * e, -1, -1)], dim=1)
+        tokens = torch.cat([token.expand(b * e, -1, -1), self.text_proj(text)], dim=1)
+        pos = torch.cat([token_pos.expand(b * e, -1, -1), self.text_pos[:, :length].expand(b * e, -1, -1)], dim=1)
         padding = torch.cat([torch.zeros(b * e, 1, dtype=torch.bool, device=text.device), text_padding], dim=1)
         repeated = Encoding(centres=encoding.centres.repeat_interleave(e, 0),
                             layers=[layer.repeat_interleave(e, 0) for layer in encoding.layers],
                             features=encoding.features.repeat_interleave(e, 0))
-        ref = self.decoder(tokens, pos, repeated, padding)[:, 0].reshape(b, e, -1)
+        return self.decoder(tokens, pos, repeated, padding)[:, 0].reshape(b, e, -1)
+
+    def ground(self, encoding: Encoding, point_features: torch.Tensor, text: torch.Tensor,
+               text_padding: torch.Tensor) -> torch.Tensor:
+        """(B, E, N) mask logits of the targets of E expressions per cloud from their text tokens (B, E, L, Dt),
+        padding (B, E, L) True = pad."""
+        ref = self._phrase_outputs(self.ref_token, self.ref_pos, encoding, text, text_padding)
         return torch.einsum("bed,bnd->ben", self.ref_embed(ref), point_features)
+
+    def locate(self, encoding: Encoding, text: torch.Tensor, text_padding: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) points (normalised frame) named by P place phrases per cloud (tokens (B, P, L, Dt), padding
+        (B, P, L)): the heatmap-weighted group centre plus an offset, as the policy predicts its position."""
+        if not self.heads.place:
+            raise ValueError("this model has no place head (PretrainHeadsConfig.place is False)")
+        out = self._phrase_outputs(self.place_token, self.place_pos, encoding, text, text_padding)  # B P d
+        features = encoding.features  # B G d
+        similarity = F.cosine_similarity(features[:, None], out[:, :, None], dim=-1) / HEATMAP_TEMPERATURE
+        heatmap = similarity.softmax(dim=-1)  # B P G
+        anchor = torch.einsum("bpg,bgc->bpc", heatmap, encoding.centres)
+        pooled = torch.einsum("bpg,bgd->bpd", heatmap, features)
+        return anchor + self.place_offset(torch.cat([out, pooled], dim=-1))
 
     # ------------------------------------------------------------------ one batch
     def forward(self, batch, mask_ratio: float = 0.6,
-                tasks: frozenset[str] = frozenset({"mpm", "cml", "ins", "reg", "gps"})) -> dict:
+                tasks: frozenset[str] = frozenset({"mpm", "cml", "ins", "reg", "gps", "pla"})) -> dict:
         """The predictions of the ``tasks`` that ``batch`` (a ``PretrainBatch``) trains by its kind
         (``data.TASKS_OF``):
 
         - ``mpm`` (``MaskedPrediction``) and ``cml`` ((B, F_img) or None, (B, F_txt)) for single and multi;
-        - ``ins`` (``InstancePrediction``) and ``reg`` ((B, E, N) logits) for multi;
+        - ``ins`` (``InstancePrediction``) and ``reg`` ((B, E, N) logits) for multi, and ``pla`` ((B, P, 3)
+          points) where the model has the place head and the batch holds place phrases;
         - ``gps`` (``GraspPrediction``) for grasp.
 
         The masked groups (``mask_ratio`` of them, drawn from torch's global generator) differ per sample."""
         points, centre_idx, group_idx = batch.points, batch.centre_idx, batch.group_idx
         out = {}
-        wanted = {"single": {"mpm", "cml"}, "multi": {"mpm", "cml", "ins", "reg"}, "grasp": {"gps"}}[batch.kind]
+        wanted = {"single": {"mpm", "cml"}, "multi": {"mpm", "cml", "ins", "reg", "pla"}, "grasp": {"gps"}}[batch.kind]
         wanted &= set(tasks)
+        if not (self.heads.place and batch.place_tokens is not None):
+            wanted.discard("pla")
         if wanted & {"mpm", "cml"}:
             b, g = centre_idx.shape
             noise = torch.rand(b, g, device=points.device)
@@ -242,7 +280,7 @@ class SugarPretrainModel(nn.Module):
                 out["mpm"] = mpm
             if "cml" in wanted:
                 out["cml"] = self.cross_modal(visible)
-        if wanted & {"ins", "reg", "gps"}:
+        if wanted & {"ins", "reg", "gps", "pla"}:
             encoding = self.encode(points, centre_idx, group_idx)
             features = self.point_features(points, encoding)
             if "gps" in wanted:
@@ -251,4 +289,6 @@ class SugarPretrainModel(nn.Module):
                 out["ins"] = self.instances(encoding, features)
             if "reg" in wanted:
                 out["reg"] = self.ground(encoding, features, batch.expression_tokens, batch.expression_padding)
+            if "pla" in wanted:
+                out["pla"] = self.locate(encoding, batch.place_tokens, batch.place_padding)
         return out

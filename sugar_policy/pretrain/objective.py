@@ -18,10 +18,11 @@ from sugar_policy.pretrain.losses import (
     grounding_loss,
     instance_losses,
     match_instances,
+    place_loss,
 )
 from sugar_policy.strict import reject_unknown_keys
 
-TASK_NAMES = ("mpm", "cml", "ins", "reg", "gps")
+TASK_NAMES = ("mpm", "cml", "ins", "reg", "gps", "pla")
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,9 @@ class PretrainLossConfig:
     """Weight of referring-expression grounding (BCE + Dice)."""
     gps: float = 1.0
     """Weight of grasp pose synthesis (BCE + pose)."""
+    pla: float = 1.0
+    """Weight of place grounding (distance in normalised units), where the run grounds places
+    (``PretrainConfig.places_per_scene`` > 0)."""
     symmetric_grasps: bool = True
     """Score a grasp's pose against the better of it and its half turn about the approach axis (False: plain L2)."""
 
@@ -67,7 +71,7 @@ class PretrainObjective:
 
     metric_names = ("total", "mpm", "mpm_xyz", "mpm_colour", "cml", "cml_text", "cml_image", "ins", "ins_mask_bce",
                     "ins_mask_dice", "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "gps", "gps_bce",
-                    "gps_pose")
+                    "gps_pose", "pla")
 
     def __init__(self, config: PretrainLossConfig):
         self.config = config
@@ -105,6 +109,8 @@ class PretrainObjective:
             parts = grounding_loss(out["reg"], batch.expression_target, batch.expression_valid)
             losses["reg"] = parts["bce"] + parts["dice"]
             scalars.update(reg_bce=float(parts["bce"].detach()), reg_dice=float(parts["dice"].detach()))
+        if "pla" in out:
+            losses["pla"] = place_loss(out["pla"], batch.place_target, batch.place_valid)
         if "gps" in out:
             gps = out["gps"]
             parts = grasp_loss(gps.logit, gps.offset, gps.rot6d, batch.points[..., :3], batch.grasp_valid,

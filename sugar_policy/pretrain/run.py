@@ -41,7 +41,7 @@ from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig, init_distr
 PRETRAIN_FORMAT = "sugar-pretrain"
 PRETRAIN_FORMAT_VERSION = 1
 NO_DECAY = frozenset({"text_pos", "mask_token", "cml_tokens", "cml_pos", "queries", "query_pos", "ref_token",
-                      "ref_pos"})
+                      "ref_pos", "place_token", "place_pos"})
 """Learned tokens of the pre-training model: no weight decay, like biases and norms."""
 
 
@@ -74,6 +74,10 @@ class PretrainConfig:
     """Instances with fewer points are no segmentation targets (SUGAR: 32)."""
     expressions_per_scene: int = 1
     """Referring expressions grounded per multi-object scene and step (decoder passes on one shared encoding)."""
+    places_per_scene: int = 0
+    """Place phrases (``the place left of the red cup``: a point in free space) located per multi-object scene and
+    step, a task SUGAR does not have (0: none). Needs ``--prep.no-rotate``: the phrases name sides in the robot's
+    frame, which a rotated cloud no longer has."""
     image_teacher: str | None = None
     """CLIP directory (transformers format) whose features ``sugar-bc image-teacher`` stored in ``single`` and
     ``multi``: cross-modal learning then also regresses them from the [img] token. None: the text teacher only."""
@@ -104,6 +108,12 @@ class PretrainConfig:
         value = self.expressions_per_scene
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"expressions_per_scene must be an int >= 1, got {value!r}")
+        value = self.places_per_scene
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"places_per_scene must be an int >= 0, got {value!r}")
+        if value and self.prep.rotate:
+            raise ValueError("places_per_scene > 0 needs --prep.no-rotate: place phrases name the robot's left, "
+                             "right, front and back, which a cloud rotated about the vertical no longer has")
 
     @property
     def stage1_steps(self) -> int:
@@ -175,10 +185,11 @@ def saved_pretrain_config(root: Path) -> PretrainConfig:
     return PretrainConfig.from_dict(json.loads(RunLayout(root).config.read_text())["pretrain"])
 
 
-def corpus_strings(corpora: list[CorpusArrays], prompts: list[str]) -> tuple[set[str], set[str]]:
+def corpus_strings(corpora: list[CorpusArrays], prompts: list[str], places: bool = False
+                   ) -> tuple[set[str], set[str]]:
     sentences, expressions = set(prompts), set()
     for arrays in corpora:
-        more, exprs = arrays.strings()
+        more, exprs = arrays.strings(places)
         sentences |= more
         expressions |= exprs
     return sentences, expressions
@@ -197,6 +208,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
 
         dim = image_feature_dim(sub_corpus(config.data, "single"), config.image_teacher)
         config = replace(config, heads=replace(config.heads, image_teacher_dim=dim))
+    config = replace(config, heads=replace(config.heads, place=config.places_per_scene > 0))
     resume = check_resumable(layout, config, resume, load_saved=saved_pretrain_config)
     train_corpora = {name: CorpusArrays(sub_corpus(config.data, name)) for name in ("single", "multi")}
     if config.image_teacher is not None:
@@ -209,15 +221,16 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
         val_corpora = {name: CorpusArrays(sub_corpus(config.data, f"val-{name}")) for name in ("single", "multi")}
     prompts = category_prompts(train_corpora["single"].root)
     encoder = build_text_encoder(config.text)
-    bank = TextBank.build(*corpus_strings([*train_corpora.values(), *val_corpora.values()], prompts), config.text,
-                          encoder=encoder)
+    bank = TextBank.build(*corpus_strings([*train_corpora.values(), *val_corpora.values()], prompts,
+                                          places=config.places_per_scene > 0), config.text, encoder=encoder)
     if bank.feature_dim != config.heads.text_teacher_dim:
         config = replace(config, heads=replace(config.heads, text_teacher_dim=bank.feature_dim))
     model_config = model_config_of(config, encoder.feature_dim)
     del encoder
     grouping = GroupingSpec(model_config.num_points, model_config.num_groups, model_config.group_size)
     dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
-                           config.min_instance_points, expressions_per_scene=config.expressions_per_scene)
+                           config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
+                           places_per_scene=config.places_per_scene)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
     if rank == 0:
         if not resume and layout.root.exists():

@@ -27,7 +27,8 @@ def scene(rng: np.random.Generator, index: int, objects: int, points: int = 4096
         ids.append(np.full(count, i + 1))
         described.append({"instance_id": i + 1, "key": f"primitive/{category}/{colour}/small", "category": category,
                           "colour": colour, "size": "small", "description": f"a {colour} {category}",
-                          "descriptions": [f"a {colour} {category}", f"the {category} is {colour}"]})
+                          "descriptions": [f"a {colour} {category}", f"the {category} is {colour}"],
+                          "extents": [0.06, 0.06, 0.06], "position": centre.tolist(), "num_points": int(count)})
     if plane:
         rest = points - sum(counts)
         xyz.append(np.c_[rng.uniform(-0.3, 0.3, (rest, 2)), np.zeros(rest)])

@@ -13,6 +13,7 @@ from sugar_envs.scenes.expressions import (
     SceneObject,
     caption,
     descriptions,
+    place_expressions,
     referring_expressions,
 )
 
@@ -121,3 +122,25 @@ def test_descriptions_and_caption_use_the_right_article():
     objects = [SceneObject(2, "duck", "yellow", (0.1,) * 3, (0, 0, 0), 50),
                SceneObject(1, "cup", "orange", (0.1,) * 3, (0, 0, 0), 50)]
     assert caption(objects) == "an orange cup and a yellow duck on a table"
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_a_place_lies_beside_its_unique_visible_landmark_on_the_named_side(seed):
+    objects = random_scene(np.random.default_rng(seed), 5)
+    places = place_expressions(objects)
+    for text, point, landmark_id in places:
+        m = re.fullmatch(r"the place (left of|right of|in front of|behind) (the .+)", text)
+        assert m, text
+        landmarks = satisfying(m[2], objects)
+        assert len(landmarks) == 1 and landmarks[0].visible and landmarks[0].instance_id == landmark_id, text
+        o = landmarks[0]
+        dx, dy = point[0] - o.position[0], point[1] - o.position[1]
+        half_x, half_y = o.extents[0] / 2, o.extents[1] / 2
+        gap = {"left of": dy - half_y, "right of": -dy - half_y, "in front of": -dx - half_x, "behind": dx - half_x}
+        across = {"left of": dx, "right of": dx, "in front of": dy, "behind": dy}
+        assert gap[m[1]] == pytest.approx(0.05) and across[m[1]] == pytest.approx(0), text
+        assert point[2] == pytest.approx(o.position[2])
+    named = {o.instance_id for o in objects if o.visible and any(satisfying(t, objects) == [o] for t in
+                                                                  (f"the {o.category}", f"the {o.colour} {o.category}",
+                                                                   f"the {o.colour} object"))}
+    assert len(places) == 4 * len(named)

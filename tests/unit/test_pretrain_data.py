@@ -7,7 +7,7 @@ import torch
 
 from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.pretrain import read_samples
-from sugar_policy.pretrain.batch import SamplePrepConfig
+from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
 from sugar_policy.pretrain.data import (
     TASKS_OF,
     CorpusArrays,
@@ -18,8 +18,8 @@ from sugar_policy.pretrain.data import (
     interleave,
     sub_corpus,
 )
-from sugar_policy.pretrain.model import SugarPretrainModel
-from sugar_policy.pretrain.objective import PretrainLossConfig, PretrainObjective
+from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
+from sugar_policy.pretrain.objective import TASK_NAMES, PretrainLossConfig, PretrainObjective
 from sugar_policy.pretrain.text_bank import TextBank, sentence_embedding
 from tests.unit.pretrain_corpus import write_pretrain_corpus
 
@@ -152,21 +152,51 @@ def test_collated_kinds_carry_their_targets(dataset):
         PretrainBatch.collate([dataset[0], dataset[start]])
 
 
-def test_every_kind_trains_its_tasks(dataset):
+@pytest.fixture(scope="module")
+def place_dataset(corpus):
+    cfg = PRESETS["cpu"]
+    arrays = {name: CorpusArrays(sub_corpus(corpus, name)) for name in ("single", "multi")}
+    return PretrainDataset(arrays, FakeBank(), GroupingSpec(cfg.num_points, cfg.num_groups, cfg.group_size),
+                           SamplePrepConfig(rotate=False), seed=0, places_per_scene=2)
+
+
+@pytest.mark.parametrize("places", [False, True])
+def test_every_kind_trains_its_tasks(dataset, place_dataset, places):
     torch.manual_seed(0)
-    model = SugarPretrainModel(PRESETS["cpu"])
+    model = SugarPretrainModel(PRESETS["cpu"], PretrainHeadsConfig(place=places))
     objective = PretrainObjective(PretrainLossConfig())
-    names = {"mpm": "mpm", "cml": "cml", "ins": "ins", "reg": "reg", "gps": "gps"}
+    data = place_dataset if places else dataset
     for kind in ("single", "multi", "grasp"):
-        start = dataset.offsets[kind][0]
-        batch = PretrainBatch.collate([dataset[start], dataset[start + 1]])
+        start = data.offsets[kind][0]
+        batch = PretrainBatch.collate([data[start], data[start + 1]])
         model.zero_grad()
         total, scalars = objective(model, batch)
         total.backward()
-        trained = {names[t] for t in TASKS_OF[kind]}
-        assert trained <= set(scalars) and not ({"mpm", "cml", "ins", "reg", "gps"} - trained) & set(scalars)
+        trained = set(TASKS_OF[kind]) - ({"pla"} if not places else set())
+        assert trained <= set(scalars) and not (set(TASK_NAMES) - trained) & set(scalars)
         assert np.isfinite(scalars["total"]) and scalars["total"] > 0
         assert model.encoder.tokenizer.stage1[0].weight.grad.abs().sum() > 0
+        if kind == "multi" and places:
+            assert model.place_offset[0].weight.grad.abs().sum() > 0 and scalars["pla"] > 0
+
+
+def test_place_targets_are_the_named_points_in_the_network_frame(place_dataset):
+    start, size = place_dataset.offsets["multi"]
+    multi = place_dataset.corpora["multi"]
+    for i in range(size):
+        item = place_dataset[start + i]
+        prepared = prepare_sample(multi.sample(i), place_dataset.prep, np.random.default_rng([0, 0, start + i]))
+        np.testing.assert_array_equal(item["points"], prepared.points)  # the same draws as the dataset's
+        named = {text: np.asarray(point) for text, point, _ in multi.places(i)}
+        assert 1 <= len(item["place_targets"]) <= 2
+        for tokens, target in zip(item["place_tokens"], item["place_targets"], strict=True):
+            world = target * prepared.radius + prepared.centre
+            # the fake bank's tokens depend on a phrase's length only: one of those phrases is the one drawn
+            candidates = [named[t] for t in named if torch.equal(place_dataset.bank.expression(t), tokens)]
+            assert min(np.abs(world - point).max() for point in candidates) < 1e-9
+    batch = PretrainBatch.collate([place_dataset[start], place_dataset[start + 1]])
+    assert batch.place_tokens.shape[:2] == batch.place_target.shape[:2] == batch.place_valid.shape
+    assert batch.radius.shape == (2,) and bool(batch.place_valid.any())
 
 
 def test_sentence_embeddings_have_unit_rms():

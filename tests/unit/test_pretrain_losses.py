@@ -24,6 +24,7 @@ from sugar_policy.pretrain.losses import (
     match_instances,
     pad_instances,
     pairwise_costs,
+    place_loss,
     random_group_mask,
     rotation_from_6d,
     rotation_to_6d,
@@ -408,3 +409,11 @@ def test_random_group_mask_masks_exactly_round_ratio_and_is_seeded():
         assert torch.equal(visible[row], (~a[row]).nonzero().reshape(-1))
     with pytest.raises(ValueError):
         masked_group_indices(torch.tensor([[True, False], [True, True]]))
+
+
+def test_place_loss_is_the_mean_distance_over_valid_slots():
+    pred = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], [[3.0, 4.0, 0.0], [9.0, 9.0, 9.0]]])
+    target = torch.zeros(2, 2, 3)
+    valid = torch.tensor([[True, False], [True, False]])
+    assert place_loss(pred, target, valid).item() == pytest.approx((0.0 + 5.0) / 2)
+    assert place_loss(pred, target, torch.zeros(2, 2, dtype=torch.bool)).item() == 0.0

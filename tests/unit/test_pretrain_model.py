@@ -10,7 +10,7 @@ from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
 
 TINY = ModelConfig(num_points=128, num_groups=16, group_size=8, dim=32, depth=2, heads=2,
                    pointnet_widths=(16, 16, 32), drop_path=0.0, text_dim=12, max_text_tokens=6)
-HEADS = PretrainHeadsConfig(mpm_depth=1, num_queries=4, text_teacher_dim=10, image_teacher_dim=7)
+HEADS = PretrainHeadsConfig(mpm_depth=1, num_queries=4, text_teacher_dim=10, image_teacher_dim=7, place=True)
 
 
 def disjoint_groups(batch):
@@ -42,6 +42,12 @@ def test_heads_give_their_shapes():
     assert logits.shape == (2, 3, 128)
     one = model.ground(encoding, features, text[:, 1:2], torch.zeros(2, 1, 5, dtype=torch.bool))
     torch.testing.assert_close(one[:, 0], logits[:, 1])  # the expressions of a cloud do not see each other
+    places = model.locate(encoding, text, torch.zeros(2, 3, 5, dtype=torch.bool))
+    assert places.shape == (2, 3, 3)
+    one = model.locate(encoding, text[:, 2:], torch.zeros(2, 1, 5, dtype=torch.bool))
+    torch.testing.assert_close(one[:, 0], places[:, 2])
+    without = SugarPretrainModel(TINY, PretrainHeadsConfig(num_queries=4, text_teacher_dim=10))
+    assert not any(name.startswith("place_") for name in without.state_dict())
     assert SugarPretrainModel(TINY, PretrainHeadsConfig(num_queries=4, text_teacher_dim=10)).cross_modal(
         visible)[0] is None
 
@@ -90,7 +96,8 @@ def tiny_batch(generator):
     pose[..., :3, 3] = points[..., :3] + 0.05
     return {"points": points, "instance_id": instance_id, "grasp_valid": grasp_valid, "grasp_pose": pose,
             "text": torch.randn(b, 4, 12, generator=generator), "text_padding": torch.zeros(b, 4, dtype=torch.bool),
-            "ref_target": instance_id == 2, "txt_teacher": torch.randn(b, 10, generator=generator),
+            "ref_target": instance_id == 2, "place_target": torch.tensor([[[0.5, 0.45, 0.2]]]).expand(b, 1, 3),
+            "txt_teacher": torch.randn(b, 10, generator=generator),
             "img_teacher": torch.randn(b, 7, generator=generator),
             "instance_features": [torch.randn(3, 10, generator=generator) for _ in range(b)]}
 
@@ -113,7 +120,9 @@ def task_losses(model, batch, mask):
                                  batch["instance_features"], matches)
     ground = losses.grounding_loss(model.ground(encoding, features, batch["text"][:, None],
                                                 batch["text_padding"][:, None])[:, 0], batch["ref_target"])
+    place = model.locate(encoding, batch["text"][:, None], batch["text_padding"][:, None])
     return {
+        "pla": losses.place_loss(place, batch["place_target"], torch.ones(2, 1, dtype=torch.bool)),
         "mpm": losses.chamfer_with_colour(masked.pred, masked.target)[0],
         "cml": losses.cml_loss(text, batch["txt_teacher"]) + losses.cml_loss(image, batch["img_teacher"]),
         "gps": grasp_terms["bce"] + grasp_terms["pose"],

@@ -16,6 +16,7 @@ from sugar_policy.cli import main
 from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
+from sugar_policy.pretrain.batch import SamplePrepConfig
 from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained
 from sugar_policy.pretrain.metrics import average_precision, mask_iou
 from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
@@ -166,3 +167,25 @@ def test_torchrun_two_gloo_ranks_pretrain_identically(corpus, tmp_path):
     with open(tmp_path / "ddp" / "metrics.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert rows[-1]["step"] == "5" and any(r["gps"] for r in rows) and any(r["reg"] for r in rows)
+
+
+def test_a_run_that_grounds_places(corpus, tmp_path):
+    with pytest.raises(ValueError, match="no-rotate"):
+        replace(config_for(corpus, tmp_path / "bad"), places_per_scene=1)
+    out = tmp_path / "places"
+    config = replace(config_for(corpus, out), places_per_scene=2, prep=SamplePrepConfig(rotate=False))
+    pretrain(config)
+    with open(RunLayout(out).metrics) as handle:
+        assert any(row["pla"] for row in csv.DictReader(handle))
+    with open(out / "validation.csv") as handle:
+        last = list(csv.DictReader(handle))[-1]
+    assert float(last["place_error_cm"]) > 0 and 0 <= float(last["place_acc_5cm"]) <= 1
+    model = load_pretrained_model(out)
+    assert model.heads.place and "place_offset.0.weight" in model.state_dict()
+    report = evaluate_pretrained(PretrainEvalConfig(checkpoint=str(out), data=str(corpus),
+                                                    out=str(tmp_path / "eval.json"), samples=3, grasp_objects=0,
+                                                    device="cpu"))
+    assert report["places"]["phrases"] == 3 and report["places"]["error_cm"] > 0
+    policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(), ("SugarReachTarget-v0",))
+    report = load_matching_parameters(policy, out)
+    assert "place_offset.0.weight" in report["not_in_model"] and "text_proj.weight" in report["loaded"]
