@@ -158,6 +158,20 @@ def referring_expressions(objects: list[SceneObject]) -> list[tuple[str, int]]:
     return found
 
 
+EXPRESSION_TYPES = ("attribute", "superlative", "relation")
+
+
+def expression_type(text: str) -> str:
+    """Which part of the grammar made ``text``: ``attribute``, ``superlative`` (size, side or distance extremes)
+    or ``relation`` (to a landmark)."""
+    words = f" {text} "
+    if any(f" {relation} " in words for relation in RELATIONS):
+        return "relation"
+    if any(f" {word} " in words for word in (*SIZE_WORDS, *SIDE_WORDS, *DISTANCE_WORDS)):
+        return "superlative"
+    return "attribute"
+
+
 def place_expressions(objects: list[SceneObject]) -> list[tuple[str, tuple[float, float, float], int]]:
     """Phrases naming a point in free space beside a visible landmark that an attribute expression names uniquely,
     as (text, world point, landmark's instance id), in a fixed order. ``the place left of|right of|in front

@@ -5,7 +5,7 @@ on, seeds never used in training).
   teacher's embeddings of ``a {category}`` for every catalogue category; top-1 / top-5 for the held-out categories
   and for seen categories in held-out colours, with the chance levels (1 / categories, 5 / categories);
 - **grounding** (``heldout-multi``): one referring expression per scene; IoU of the predicted mask, Acc@0.25,
-  Acc@0.5;
+  Acc@0.5, and Acc@0.5 per expression type (attribute, superlative, relation);
 - **places** (``heldout-multi``, only for a model with the place head): one place phrase per scene; the located
   point's distance from the named one (cm) and the share within 5 cm;
 - **instances** (``heldout-multi``): mean IoU of the matched object instances and AP@0.5;
@@ -33,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 from sugar_envs.files import write_json_atomic
+from sugar_envs.scenes.expressions import EXPRESSION_TYPES, expression_type
 from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
 from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainDataset, sub_corpus
 from sugar_policy.pretrain.losses import rotation_from_6d
@@ -117,7 +118,12 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         for _, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
                                     total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
                                     desc="grounding + instances", unit="batch"):
+            before = len(totals.values.get("grounding_iou", []))
             scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals)
+            # the valid slots in order (cloud, then slot) are the items' expressions in order
+            types = [expression_type(text) for item in items for text in item["expressions"]]
+            for kind, iou in zip(types, totals.values.get("grounding_iou", [])[before:], strict=True):
+                totals.add(f"grounding_acc_50_{kind}", float(iou >= 0.5))
     report = {
         "recognition": {
             **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},
@@ -127,6 +133,9 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         },
         "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
                       "miou": totals.mean("grounding_iou"),
+                      **{f"acc_50_{kind}": totals.mean(f"grounding_acc_50_{kind}") for kind in EXPRESSION_TYPES},
+                      **{f"expressions_{kind}": len(totals.values.get(f"grounding_acc_50_{kind}", []))
+                         for kind in EXPRESSION_TYPES},
                       "expressions": len(totals.values.get("grounding_iou", []))},
         "instances": {"miou": totals.mean("instances_iou"),
                       "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),

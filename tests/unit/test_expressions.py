@@ -13,6 +13,7 @@ from sugar_envs.scenes.expressions import (
     SceneObject,
     caption,
     descriptions,
+    expression_type,
     place_expressions,
     referring_expressions,
 )
@@ -144,3 +145,14 @@ def test_a_place_lies_beside_its_unique_visible_landmark_on_the_named_side(seed)
                                                                   (f"the {o.category}", f"the {o.colour} {o.category}",
                                                                    f"the {o.colour} object"))}
     assert len(places) == 4 * len(named)
+
+
+def test_expression_types_follow_the_grammar():
+    assert expression_type("the red cube") == expression_type("the cube") == "attribute"
+    assert expression_type("the leftmost cube") == expression_type("the tallest object") == "superlative"
+    assert expression_type("the cup closest to the robot") == "superlative"
+    assert expression_type("the cup left of the red cube") == expression_type("the object behind the duck") \
+        == "relation"
+    seen = {expression_type(t) for seed in range(10) for t, _ in referring_expressions(
+        random_scene(np.random.default_rng(seed), 5))}
+    assert seen == {"attribute", "superlative", "relation"}

@@ -129,8 +129,13 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
     assert {"recognition", "grounding", "instances", "grasps"} <= set(saved) and saved == json.loads(
         json.dumps(report))
     assert set(saved["grounding"]) >= {"acc_25", "acc_50", "miou"}
-    for value in (*saved["grounding"].values(), saved["instances"]["miou"]):
-        assert 0 <= value <= 3
+    grounding = saved["grounding"]
+    for value in (grounding["acc_25"], grounding["acc_50"], grounding["miou"], saved["instances"]["miou"]):
+        assert 0 <= value <= 1
+    counts = {kind: grounding[f"expressions_{kind}"] for kind in ("attribute", "superlative", "relation")}
+    assert sum(counts.values()) == grounding["expressions"]
+    assert sum(n * grounding[f"acc_50_{k}"] for k, n in counts.items() if n) == pytest.approx(
+        grounding["acc_50"] * grounding["expressions"])
     assert saved["recognition"]["chance_top1"] == pytest.approx(1 / saved["meta"]["categories"])
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
 
