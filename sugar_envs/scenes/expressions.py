@@ -73,6 +73,12 @@ class SceneObject:
         return float(np.hypot(self.position[0] - ROBOT_BASE_POSITION[0], self.position[1] - ROBOT_BASE_POSITION[1]))
 
 
+def objects_of(described: list[dict]) -> list[SceneObject]:
+    """The ``SceneObject``s of a sample's stored ``objects`` metadata."""
+    return [SceneObject(o["instance_id"], o["category"], o["colour"], tuple(o["extents"]), tuple(o["position"]),
+                        o["num_points"]) for o in described]
+
+
 def of_noun(objects: list[SceneObject], noun: str) -> list[SceneObject]:
     return [o for o in objects if noun == "object" or o.category == noun]
 

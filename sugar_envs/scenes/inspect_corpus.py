@@ -1,7 +1,8 @@
 """``sugar-bc scenes-inspect DIR [--render]``: what a corpus holds, and pictures of its samples.
 
-A picture shows one sample twice from above at an angle: the cloud in its own colours, then by instance with a
-few grasps drawn as gripper outlines; the caption and some referring expressions are written below. ``--ply``
+A picture shows one sample twice from above at an angle: the cloud in its own colours with the points that one
+object's place phrases name (pre-training's place task), then by instance with a few grasps drawn as gripper
+outlines; the caption, some referring expressions and those place phrases are written below. ``--ply``
 also exports each drawn sample as a ``.ply`` (open3d) that any point-cloud viewer opens.
 """
 
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sugar_envs.scenes.expressions import objects_of, place_expressions
 from sugar_envs.scenes.shards import CATALOGUE_FILE, SHARD_DIR, read_corpus_info, read_samples
 
 GRASPS_DRAWN = 6
@@ -81,6 +83,8 @@ def draw_sample(sample: dict, out: Path) -> Path:
     from sugar_envs.scenes.grasps import gripper_outline
 
     xyz, rgb = sample["points"][:, :3], sample["points"][:, 3:]
+    every_place = place_expressions(objects_of(sample["objects"])) if sample["kind"] == "multi" else []
+    places = [p for p in every_place if p[2] == every_place[0][2]] if every_place else []  # one landmark's
     figure = plt.figure(figsize=(11, 6.2))
     panels = [("colour", rgb), ("instance + grasps", instance_colours(sample["instance_id"]))]
     for column, (title, colours) in enumerate(panels, start=1):
@@ -88,6 +92,9 @@ def draw_sample(sample: dict, out: Path) -> Path:
         ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=np.clip(colours, 0, 1), s=1.5, depthshade=False)
         ax.set_title(title)
         ax.view_init(elev=45, azim=200)
+        if column == 1 and places:
+            marks = np.array([point for _, point, _ in places])
+            ax.scatter(marks[:, 0], marks[:, 1], marks[:, 2], c="red", marker="x", s=140, linewidths=2.5, depthshade=False)
         if column == 2:
             draw_grasps(ax, sample, gripper_outline)
         low, high = xyz.min(axis=0), xyz.max(axis=0)
@@ -99,6 +106,7 @@ def draw_sample(sample: dict, out: Path) -> Path:
         ax.set_xlabel("x")
         ax.set_ylabel("y")
     written = [f"{text}  -> {instance}" for text, instance in sample["expressions"][:EXPRESSIONS_WRITTEN]]
+    written += [f"{text}  -> x ({', '.join(f'{v:.2f}' for v in point)})" for text, point, _ in places[:2]]
     title = f"{sample['kind']} sample {sample['index']} ({sample['split']}): {sample['caption']}"
     lines = [*textwrap.wrap(title, 130), *written]
     figure.text(0.02, 0.02, "\n".join(lines), fontsize=9, family="monospace", va="bottom")

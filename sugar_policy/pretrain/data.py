@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, SceneObject, place_expressions
+from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, objects_of, place_expressions
 from sugar_envs.scenes.shards import SHARD_DIR, CorpusError, _open_shard, read_corpus_info, shard_path
 from sugar_policy.model.grouping import group_cloud
 from sugar_policy.pretrain.batch import PreparedSample, SamplePrepConfig, prepare_sample
@@ -89,9 +89,7 @@ class CorpusArrays:
 
     def places(self, i: int) -> list[tuple[str, tuple[float, float, float], int]]:
         """Sample ``i``'s place phrases (``place_expressions`` of its objects as the metadata records them)."""
-        objects = [SceneObject(o["instance_id"], o["category"], o["colour"], tuple(o["extents"]),
-                               tuple(o["position"]), o["num_points"]) for o in self.meta[i]["objects"]]
-        return place_expressions(objects)
+        return place_expressions(objects_of(self.meta[i]["objects"]))
 
     def strings(self, places: bool = False) -> tuple[set[str], set[str]]:
         """(teacher strings: descriptions and captions, expressions, with the place phrases if ``places``) of every
