@@ -94,7 +94,8 @@ def draw_sample(sample: dict, out: Path) -> Path:
         ax.view_init(elev=45, azim=200)
         if column == 1 and places:
             marks = np.array([point for _, point, _ in places])
-            ax.scatter(marks[:, 0], marks[:, 1], marks[:, 2], c="red", marker="x", s=140, linewidths=2.5, depthshade=False)
+            ax.scatter(marks[:, 0], marks[:, 1], marks[:, 2], c="red", marker="x", s=140, linewidths=2.5,
+                       depthshade=False)
         if column == 2:
             draw_grasps(ax, sample, gripper_outline)
         low, high = xyz.min(axis=0), xyz.max(axis=0)

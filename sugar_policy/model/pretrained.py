@@ -204,12 +204,23 @@ def resolve_weights_dir(source: str | Path) -> Path:
     return resolve_policy_dir(path)
 
 
+SHARED_MODULES = (("encoder.norm", "decoder.norm"),)
+"""Modules that are one module under two names (the prompt decoder applies the encoder's final norm); a weights
+file holds each shared tensor under one of them."""
+
+
 def weight_names(source: str | Path) -> list[str]:
-    """The tensor names in the weights at ``source`` (``resolve_weights_dir``), without loading them."""
+    """The tensor names in the weights at ``source`` (``resolve_weights_dir``), without loading them, with the
+    other names of shared tensors (``SHARED_MODULES``)."""
     from safetensors import safe_open
 
     with safe_open(str(resolve_weights_dir(source) / WEIGHTS_FILE), "pt") as weights:
-        return list(weights.keys())
+        names = list(weights.keys())
+    for pair in SHARED_MODULES:
+        for held, other in (pair, pair[::-1]):
+            names += [other + name[len(held):] for name in names if under_prefix(name, (held,))
+                      and other + name[len(held):] not in names]
+    return names
 
 
 def under_prefix(name: str, prefixes: tuple[str, ...]) -> bool:

@@ -1,6 +1,7 @@
 """The self-contained policy: saved-policy files, the run layout, the legacy format, acting on observations."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -164,3 +165,22 @@ def test_init_leaves_skipped_parts_fresh_and_reports_them(tmp_path):
     assert torch.equal(without_decoder.decoder.norm.weight, fresh["decoder.norm.weight"])
     # a prefix is a whole dotted part: "encoder.block" skips nothing
     assert load_matching_parameters(tiny_policy(seed=2), tmp_path / "source", skip=("encoder.block",))["skipped"] == []
+
+
+def test_the_shared_final_norm_can_be_skipped_under_either_name():
+    from sugar_policy.bc.train import check_init_skip
+    from sugar_policy.model.config import PRESETS
+    from sugar_policy.model.pretrained import weight_names
+
+    names = weight_names("sugar-cpu")
+    assert "encoder.norm.weight" in names and "decoder.norm.weight" in names
+    for prefix in ("encoder.norm", "decoder.norm"):
+        check_init_skip("sugar-cpu", (prefix,))
+        torch.manual_seed(0)
+        policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(),
+                             ("SugarReachTarget-v0",))
+        report = load_matching_parameters(policy, "sugar-cpu", skip=(prefix,))
+        assert torch.equal(policy.encoder.norm.weight, torch.ones_like(policy.encoder.norm.weight))  # fresh
+        assert policy.decoder.norm is policy.encoder.norm and "encoder.tokenizer.stage1.0.weight" in report["loaded"]
+    with pytest.raises(ValueError, match="match no tensor"):
+        check_init_skip("sugar-cpu", ("encoder.normal",))
