@@ -211,7 +211,6 @@ class PretrainDataset(Dataset):
                 "expression_tokens": [self.bank.expression(text) for text, _ in picked],
                 "expression_targets": [instance_id == target for _, target in picked]}
 
-
     def _places(self, places: list, prepared: PreparedSample, rng: np.random.Generator) -> dict:
         """``places_per_scene`` distinct place phrases whose landmarks have >= ``MIN_VISIBLE_POINTS`` in the cloud,
         with their points in the network's frame (fewer where the scene has fewer)."""

@@ -118,12 +118,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         for _, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
                                     total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
                                     desc="grounding + instances", unit="batch"):
-            before = len(totals.values.get("grounding_iou", []))
-            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals)
-            # the valid slots in order (cloud, then slot) are the items' expressions in order
             types = [expression_type(text) for item in items for text in item["expressions"]]
-            for kind, iou in zip(types, totals.values.get("grounding_iou", [])[before:], strict=True):
-                totals.add(f"grounding_acc_50_{kind}", float(iou >= 0.5))
+            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, types)
     report = {
         "recognition": {
             **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},

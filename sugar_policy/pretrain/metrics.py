@@ -109,9 +109,10 @@ def masked_points(model, batch: PretrainBatch, totals: MetricTotals, prefix: str
 
 
 def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], plane_masks: list[torch.Tensor | None],
-                totals: MetricTotals) -> None:
+                totals: MetricTotals, expression_types: list[str] | None = None) -> None:
     """Instances and grounding on a multi-object batch; ``object_masks[b]`` (K, N) the objects' masks,
-    ``plane_masks[b]`` (N,) the kept table's points or None."""
+    ``plane_masks[b]`` (N,) the kept table's points or None; ``expression_types``, the type of each expression
+    in slot order (cloud, then slot), adds Acc@0.5 per type."""
     encoding = model.encode(batch.points, batch.centre_idx, batch.group_idx)
     features = model.point_features(batch.points, encoding)
     logits = model.ground(encoding, features, batch.expression_tokens, batch.expression_padding)
@@ -124,6 +125,8 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
         totals.add("grounding_iou", iou)
         totals.add("grounding_acc_25", (iou >= 0.25).float())
         totals.add("grounding_acc_50", (iou >= 0.5).float())
+        for kind, hit in zip(expression_types or [], (iou >= 0.5).tolist(), strict=expression_types is not None):
+            totals.add(f"grounding_acc_50_{kind}", float(hit))
     if model.heads.place and batch.place_valid is not None and bool(batch.place_valid.any()):
         error = (model.locate(encoding, batch.place_tokens, batch.place_padding) - batch.place_target).norm(dim=-1)
         centimetres = (error * batch.radius[:, None] * 100)[batch.place_valid]
