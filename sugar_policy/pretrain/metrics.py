@@ -124,9 +124,11 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
         iou = inter / union
         totals.add("grounding_iou", iou)
         totals.add("grounding_acc_25", (iou >= 0.25).float())
-        totals.add("grounding_acc_50", (iou >= 0.5).float())
-        for kind, hit in zip(expression_types or [], (iou >= 0.5).tolist(), strict=expression_types is not None):
-            totals.add(f"grounding_acc_50_{kind}", float(hit))
+        hit_50 = (iou >= 0.5).float()
+        totals.add("grounding_acc_50", hit_50)
+        if expression_types is not None:
+            for kind, hit in zip(expression_types, hit_50.tolist(), strict=True):
+                totals.add(f"grounding_acc_50_{kind}", hit)
     if model.heads.place and batch.place_valid is not None and bool(batch.place_valid.any()):
         error = (model.locate(encoding, batch.place_tokens, batch.place_padding) - batch.place_target).norm(dim=-1)
         centimetres = (error * batch.radius[:, None] * 100)[batch.place_valid]
