@@ -8,8 +8,11 @@ The grammar (every expression is one of these; ``NOUN`` is a category name or ``
 - relations to a landmark that an attribute expression names uniquely:
   ``the NOUN left of|right of|in front of|behind LANDMARK``.
 
-Places (``place_expressions``) name a point in free space instead of an object:
-``the place left of|right of|in front of|behind LANDMARK``.
+Places (``place_expressions``) name a point in free space instead of an object, in two kinds (``PLACE_KINDS``):
+
+- ``side``: ``the place left of|right of|in front of|behind LANDMARK``, in the robot's frame;
+- ``far_side``: ``the place on the far side of LANDMARK from OTHER``, beyond the landmark on the line from the other
+  object through it (where a push of the landmark away from the other object starts), in any frame.
 
 The robot stands behind the table at ``ROBOT_BASE_POSITION`` and faces +x, so its left is +y and "in front of" a
 landmark means nearer the robot (smaller x). Extremes and relations need a clear margin, so that a person looking
@@ -21,6 +24,7 @@ checked against every object of the scene, visible or not. Pure python: no simul
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,6 +44,8 @@ PLACE_DIRECTIONS = {"left of": (0.0, 1.0), "right of": (0.0, -1.0), "in front of
 """Unit (x, y) step from a landmark to the place a phrase names, in the robot's frame."""
 PLACE_GAP = 0.05
 """Metres between a landmark's bounding box and the place beside it."""
+PLACE_KINDS = ("side", "far_side")
+FAR_SIDE_WORDS = "on the far side of"
 
 
 @dataclass(frozen=True)
@@ -178,22 +184,62 @@ def expression_type(text: str) -> str:
     return "attribute"
 
 
-def place_expressions(objects: list[SceneObject]) -> list[tuple[str, tuple[float, float, float], int]]:
-    """Phrases naming a point in free space beside a visible landmark that an attribute expression names uniquely,
-    as (text, world point, landmark's instance id), in a fixed order. ``the place left of|right of|in front
-    of|behind LANDMARK`` is ``PLACE_GAP`` beyond the landmark's bounding box on that side, at the height of its
-    centre."""
+class Place(NamedTuple):
+    """A point in free space that a phrase names."""
+
+    text: str
+    point: tuple[float, float, float]
+    """World point (m)."""
+    objects: tuple[int, ...]
+    """Instance ids of the objects the phrase names (each must be seen for the phrase to be used)."""
+    kind: str
+    """One of ``PLACE_KINDS``."""
+
+
+def place_expressions(objects: list[SceneObject], kinds: tuple[str, ...] = ("side",)) -> list[Place]:
+    """The place phrases of ``kinds`` whose objects are visible and named uniquely by an attribute expression, in a
+    fixed order (kind, landmark, then direction or other object). A place is ``PLACE_GAP`` beyond the landmark's
+    bounding box at the height of its centre: on the named side (``side``), or along the horizontal line from the
+    other object's centre through the landmark's (``far_side``; pairs less than ``POSITION_MARGIN`` apart have no
+    such line)."""
+    unknown = set(kinds) - set(PLACE_KINDS)
+    if unknown:
+        raise ValueError(f"unknown place kinds {sorted(unknown)}; known: {PLACE_KINDS}")
     names = attribute_names(objects)
+    landmarks = [o for o in objects if o.visible and names[o.instance_id]]
     found = []
-    for landmark in objects:
-        if not (landmark.visible and names[landmark.instance_id]):
-            continue
-        x, y, z = landmark.position
-        for relation, (dx, dy) in PLACE_DIRECTIONS.items():
-            reach = (abs(dx) * landmark.extents[0] + abs(dy) * landmark.extents[1]) / 2 + PLACE_GAP
-            found.append((f"the place {relation} {names[landmark.instance_id][0]}",
-                          (float(x + dx * reach), float(y + dy * reach), float(z)), landmark.instance_id))
+    if "side" in kinds:
+        for landmark in landmarks:
+            for relation, step in PLACE_DIRECTIONS.items():
+                found.append(Place(f"the place {relation} {names[landmark.instance_id][0]}",
+                                   beyond_box(landmark, step), (landmark.instance_id,), "side"))
+    if "far_side" in kinds:
+        for landmark in landmarks:
+            for other in landmarks:
+                away = np.subtract(landmark.position[:2], other.position[:2])
+                length = float(np.hypot(*away))
+                if other is landmark or length < POSITION_MARGIN:
+                    continue
+                text = (f"the place {FAR_SIDE_WORDS} {names[landmark.instance_id][0]} from "
+                        f"{names[other.instance_id][0]}")
+                found.append(Place(text, beyond_box(landmark, tuple(away / length)),
+                                   (landmark.instance_id, other.instance_id), "far_side"))
     return found
+
+
+def beyond_box(landmark: SceneObject, step: tuple[float, float]) -> tuple[float, float, float]:
+    """The point ``PLACE_GAP`` beyond the landmark's bounding box along the horizontal unit ``step`` from its
+    centre, at the centre's height."""
+    half = np.asarray(landmark.extents[:2]) / 2
+    along = np.abs(step)
+    reach = float(np.min(half[along > 0] / along[along > 0])) + PLACE_GAP
+    x, y, z = landmark.position
+    return (float(x + step[0] * reach), float(y + step[1] * reach), float(z))
+
+
+def place_kind(text: str) -> str:
+    """Which kind of place phrase ``text`` is."""
+    return "far_side" if f" {FAR_SIDE_WORDS} " in f" {text} " else "side"
 
 
 def with_article(words: str) -> str:

@@ -84,7 +84,7 @@ def draw_sample(sample: dict, out: Path) -> Path:
 
     xyz, rgb = sample["points"][:, :3], sample["points"][:, 3:]
     every_place = place_expressions(objects_of(sample["objects"])) if sample["kind"] == "multi" else []
-    places = [p for p in every_place if p[2] == every_place[0][2]] if every_place else []  # one landmark's
+    places = [p for p in every_place if p.objects == every_place[0].objects] if every_place else []  # one landmark's
     figure = plt.figure(figsize=(11, 6.2))
     panels = [("colour", rgb), ("instance + grasps", instance_colours(sample["instance_id"]))]
     for column, (title, colours) in enumerate(panels, start=1):
@@ -93,7 +93,7 @@ def draw_sample(sample: dict, out: Path) -> Path:
         ax.set_title(title)
         ax.view_init(elev=45, azim=200)
         if column == 1 and places:
-            marks = np.array([point for _, point, _ in places])
+            marks = np.array([place.point for place in places])
             ax.scatter(marks[:, 0], marks[:, 1], marks[:, 2], c="red", marker="x", s=140, linewidths=2.5,
                        depthshade=False)
         if column == 2:
@@ -107,7 +107,7 @@ def draw_sample(sample: dict, out: Path) -> Path:
         ax.set_xlabel("x")
         ax.set_ylabel("y")
     written = [f"{text}  -> {instance}" for text, instance in sample["expressions"][:EXPRESSIONS_WRITTEN]]
-    written += [f"{text}  -> x ({', '.join(f'{v:.2f}' for v in point)})" for text, point, _ in places[:2]]
+    written += [f"{text}  -> x ({', '.join(f'{v:.2f}' for v in point)})" for text, point, _, _ in places[:2]]
     title = f"{sample['kind']} sample {sample['index']} ({sample['split']}): {sample['caption']}"
     lines = [*textwrap.wrap(title, 130), *written]
     figure.text(0.02, 0.02, "\n".join(lines), fontsize=9, family="monospace", va="bottom")

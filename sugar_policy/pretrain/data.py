@@ -9,7 +9,8 @@ Each batch is of one *kind* (``KINDS``), which decides its tasks (``TASKS_OF``):
 
 - ``single``: single objects; masked point modelling + cross-modal learning (teacher: a description);
 - ``multi``: multi-object scenes; masked points, cross-modal (teacher: the caption), instances, grounding, and
-  place grounding where the run asks for it (``places_per_scene``: phrases that name a point beside an object);
+  place grounding where the run asks for it (``places_per_scene`` of each of ``place_kinds``: phrases that name a
+  point beside an object);
 - ``grasp``: multi-object scenes with their grasp labels; grasp pose synthesis.
 
 ``KindBatchSampler`` lays the kinds out over the steps: stage 1 (the first ``stage1_steps``) single objects only,
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, objects_of, place_expressions
+from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, Place, objects_of, place_expressions
 from sugar_envs.scenes.shards import SHARD_DIR, CorpusError, _open_shard, read_corpus_info, shard_path
 from sugar_policy.model.grouping import group_cloud
 from sugar_policy.pretrain.batch import PreparedSample, SamplePrepConfig, prepare_sample
@@ -87,13 +88,14 @@ class CorpusArrays:
         return {"points": self.points[i].astype(np.float32), "instance_id": self.instance_id[i].astype(np.int64),
                 "grasps": {"valid": valid, "pose": pose}, **self.meta[i]}
 
-    def places(self, i: int) -> list[tuple[str, tuple[float, float, float], int]]:
-        """Sample ``i``'s place phrases (``place_expressions`` of its objects as the metadata records them)."""
-        return place_expressions(objects_of(self.meta[i]["objects"]))
+    def places(self, i: int, kinds: tuple[str, ...] = ("side",)) -> list[Place]:
+        """Sample ``i``'s place phrases of ``kinds`` (``place_expressions`` of its objects as the metadata records
+        them)."""
+        return place_expressions(objects_of(self.meta[i]["objects"]), kinds)
 
-    def strings(self, places: bool = False) -> tuple[set[str], set[str]]:
-        """(teacher strings: descriptions and captions, expressions, with the place phrases if ``places``) of every
-        sample."""
+    def strings(self, place_kinds: tuple[str, ...] = ()) -> tuple[set[str], set[str]]:
+        """(teacher strings: descriptions and captions, expressions, with the place phrases of ``place_kinds``) of
+        every sample."""
         sentences, expressions = set(), set()
         for i, meta in enumerate(self.meta):
             sentences.add(meta["caption"])
@@ -101,8 +103,8 @@ class CorpusArrays:
                 sentences.update(obj["descriptions"])
                 sentences.add(obj["description"])
             expressions.update(text for text, _ in meta["expressions"])
-            if places and meta["kind"] == "multi":
-                expressions.update(text for text, _, _ in self.places(i))
+            if place_kinds and meta["kind"] == "multi":
+                expressions.update(place.text for place in self.places(i, place_kinds))
         return sentences, expressions
 
 
@@ -132,9 +134,10 @@ class PretrainDataset(Dataset):
 
     def __init__(self, corpora: dict[str, CorpusArrays], bank: TextBank, grouping: GroupingSpec,
                  prep: SamplePrepConfig, seed: int, min_instance_points: int = 32, deterministic: bool = False,
-                 expressions_per_scene: int = 1, places_per_scene: int = 0):
+                 expressions_per_scene: int = 1, places_per_scene: int = 0, place_kinds: tuple[str, ...] = ("side",)):
         self.corpora, self.bank, self.grouping, self.prep = corpora, bank, grouping, prep
         self.expressions_per_scene, self.places_per_scene = expressions_per_scene, places_per_scene
+        self.place_kinds = place_kinds
         self.seed, self.min_instance_points, self.deterministic = seed, min_instance_points, deterministic
         self.epoch = 0
         self.offsets, start = {}, 0
@@ -186,7 +189,7 @@ class PretrainDataset(Dataset):
         item.update(self._instances(raw, prepared.instance_id, prepared.plane_kept))
         item.update(self._expression(raw, prepared.instance_id, rng))
         if self.places_per_scene:
-            item.update(self._places(self.corpora["multi"].places(i), prepared, rng))
+            item.update(self._places(self.corpora["multi"].places(i, self.place_kinds), prepared, rng))
         return item
 
     def _instances(self, raw: dict, instance_id: np.ndarray, plane_kept: bool) -> dict:
@@ -211,16 +214,21 @@ class PretrainDataset(Dataset):
                 "expression_tokens": [self.bank.expression(text) for text, _ in picked],
                 "expression_targets": [instance_id == target for _, target in picked]}
 
-    def _places(self, places: list, prepared: PreparedSample, rng: np.random.Generator) -> dict:
-        """``places_per_scene`` distinct place phrases whose landmarks have >= ``MIN_VISIBLE_POINTS`` in the cloud,
-        with their points in the network's frame (fewer where the scene has fewer)."""
+    def _places(self, places: list[Place], prepared: PreparedSample, rng: np.random.Generator) -> dict:
+        """``places_per_scene`` distinct place phrases of each kind whose objects all have >=
+        ``MIN_VISIBLE_POINTS`` in the cloud, with their points in the network's frame (fewer where the scene has
+        fewer)."""
         counts = np.bincount(prepared.instance_id, minlength=256)
-        choices = [(text, point) for text, point, landmark in places if counts[landmark] >= MIN_VISIBLE_POINTS]
-        count = min(self.places_per_scene, len(choices))
-        picked = [choices[int(i)] for i in rng.choice(len(choices), size=count, replace=False)] if count else []
-        return {"place_tokens": [self.bank.expression(text) for text, _ in picked],
-                "place_targets": [((prepared.rotation @ np.asarray(point)) - prepared.centre) / prepared.radius
-                                  for _, point in picked]}
+        picked = []
+        for kind in self.place_kinds:
+            choices = [p for p in places if p.kind == kind and min(counts[i] for i in p.objects) >= MIN_VISIBLE_POINTS]
+            count = min(self.places_per_scene, len(choices))
+            if count:
+                picked += [choices[int(i)] for i in rng.choice(len(choices), size=count, replace=False)]
+        return {"places": [p.text for p in picked],
+                "place_tokens": [self.bank.expression(p.text) for p in picked],
+                "place_targets": [((prepared.rotation @ np.asarray(p.point)) - prepared.centre) / prepared.radius
+                                  for p in picked]}
 
 
 class KindBatchSampler(Sampler[list[int]]):

@@ -6,8 +6,9 @@ on, seeds never used in training).
   and for seen categories in held-out colours, with the chance levels (1 / categories, 5 / categories);
 - **grounding** (``heldout-multi``): one referring expression per scene; IoU of the predicted mask, Acc@0.25,
   Acc@0.5, and Acc@0.5 per expression type (attribute, superlative, relation);
-- **places** (``heldout-multi``, only for a model with the place head): one place phrase per scene; the located
-  point's distance from the named one (cm) and the share within 5 cm;
+- **places** (``heldout-multi``, only for a model with the place head): one place phrase of each kind per scene
+  (``side`` and ``far_side``, whichever kinds the run trained on); the located point's distance from the named one
+  (cm) and the share within 5 cm, over all phrases and per kind;
 - **instances** (``heldout-multi``): mean IoU of the matched object instances and AP@0.5;
 - **grasps** (``heldout-single``, simulator): per object, the ``grasps_per_object`` points with the highest grasp
   logits give grasp poses, each tried in a simulated close-and-lift (``sugar_envs.scenes.grasp_check``); the
@@ -33,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from sugar_envs.files import write_json_atomic
-from sugar_envs.scenes.expressions import EXPRESSION_TYPES, expression_type
+from sugar_envs.scenes.expressions import EXPRESSION_TYPES, PLACE_KINDS, expression_type, place_kind
 from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
 from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainDataset, sub_corpus
 from sugar_policy.pretrain.losses import rotation_from_6d
@@ -94,12 +95,14 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     categories = catalogue_categories(single.root)
     prompts = [prompt_of(c) for c in categories]
     places = model.heads.place
-    sentences, expressions = multi.strings(places)
+    place_kinds = PLACE_KINDS if places else ()
+    sentences, expressions = multi.strings(place_kinds)
     bank = TextBank.build(sentences | single.strings()[0] | set(prompts), expressions, model.text_config)
     mc = model.config
     grouping = GroupingSpec(mc.num_points, mc.num_groups, mc.group_size)
     dataset = PretrainDataset({"single": single, "multi": multi}, bank, grouping, SamplePrepConfig(rotate=False),
-                              VALIDATION_SEED, deterministic=True, places_per_scene=int(places))
+                              VALIDATION_SEED, deterministic=True, places_per_scene=int(places),
+                              place_kinds=place_kinds or ("side",))
     totals = MetricTotals()
     unseen = heldout_categories(single.root)
     prompt_features = torch.stack([bank.sentence(p) for p in prompts]).to(device)
@@ -119,7 +122,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                                     total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
                                     desc="grounding + instances", unit="batch"):
             types = [expression_type(text) for item in items for text in item["expressions"]]
-            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, types)
+            kinds = [place_kind(text) for item in items for text in item.get("places", [])]
+            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, types, kinds)
     report = {
         "recognition": {
             **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},
@@ -137,12 +141,22 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                       "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),
                       "instances": totals.ap_positives},
         "grasps": grasp_lift_rates(model, single, grouping, config, device) if config.grasp_objects else {},
-        **({"places": {"error_cm": totals.mean("place_error_cm"), "acc_5cm": totals.mean("place_acc_5cm"),
-                       "phrases": len(totals.values.get("place_error_cm", []))}} if places else {}),
+        **({"places": place_report(totals, place_kinds)} if places else {}),
         "meta": {"checkpoint": str(model.source), "step": model.step, "data": str(config.data),
                  "categories": len(categories), "heldout_categories": sorted(unseen), "commit": git_commit()},
     }
     write_json_atomic(Path(config.out), report)
+    return report
+
+
+def place_report(totals: MetricTotals, kinds: tuple[str, ...]) -> dict:
+    """Place error (cm), share within 5 cm and phrase count over all phrases, then per kind (``_side``,
+    ``_far_side``)."""
+    report = {}
+    for suffix in ("", *(f"_{kind}" for kind in kinds)):
+        report[f"error_cm{suffix}"] = totals.mean(f"place_error_cm{suffix}")
+        report[f"acc_5cm{suffix}"] = totals.mean(f"place_acc_5cm{suffix}")
+        report[f"phrases{suffix}"] = len(totals.values.get(f"place_error_cm{suffix}", []))
     return report
 
 

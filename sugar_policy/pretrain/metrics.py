@@ -109,10 +109,12 @@ def masked_points(model, batch: PretrainBatch, totals: MetricTotals, prefix: str
 
 
 def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], plane_masks: list[torch.Tensor | None],
-                totals: MetricTotals, expression_types: list[str] | None = None) -> None:
+                totals: MetricTotals, expression_types: list[str] | None = None,
+                place_kinds: list[str] | None = None) -> None:
     """Instances and grounding on a multi-object batch; ``object_masks[b]`` (K, N) the objects' masks,
     ``plane_masks[b]`` (N,) the kept table's points or None; ``expression_types``, the type of each expression
-    in slot order (cloud, then slot), adds Acc@0.5 per type."""
+    in slot order (cloud, then slot), adds Acc@0.5 per type; ``place_kinds``, the kind of each place phrase in
+    the same order, adds the place metrics per kind."""
     encoding = model.encode(batch.points, batch.centre_idx, batch.group_idx)
     features = model.point_features(batch.points, encoding)
     logits = model.ground(encoding, features, batch.expression_tokens, batch.expression_padding)
@@ -134,6 +136,10 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
         centimetres = (error * batch.radius[:, None] * 100)[batch.place_valid]
         totals.add("place_error_cm", centimetres)
         totals.add("place_acc_5cm", (centimetres <= 5).float())
+        if place_kinds is not None:
+            for kind, distance in zip(place_kinds, centimetres.tolist(), strict=True):
+                totals.add(f"place_error_cm_{kind}", distance)
+                totals.add(f"place_acc_5cm_{kind}", float(distance <= 5))
     ins = model.instances(encoding, features)
     keep = ins.objectness_logits > 0
     for b in range(len(batch)):
@@ -200,7 +206,8 @@ class Validator:
                  batch_size: int = 16):
         self.dataset = PretrainDataset(corpora, bank, grouping, config.prep, VALIDATION_SEED,
                                        config.min_instance_points, deterministic=True,
-                                       places_per_scene=min(1, config.places_per_scene))
+                                       places_per_scene=min(1, config.places_per_scene),
+                                       place_kinds=config.place_kinds)
         self.count, self.batch_size = config.val_samples, batch_size
         self.prompts = prompts
         self.prompt_features = torch.stack([bank.sentence(p) for p in prompts])

@@ -20,6 +20,7 @@ from safetensors.torch import save_model
 from tqdm import tqdm
 
 from sugar_envs.files import write_json_atomic
+from sugar_envs.scenes.expressions import PLACE_KINDS
 from sugar_policy.bc.train import check_resumable
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayout
@@ -75,9 +76,12 @@ class PretrainConfig:
     expressions_per_scene: int = 1
     """Referring expressions grounded per multi-object scene and step (decoder passes on one shared encoding)."""
     places_per_scene: int = 0
-    """Place phrases (``the place left of the red cup``: a point in free space) located per multi-object scene and
-    step, a task SUGAR does not have (0: none). Needs ``--prep.no-rotate``: the phrases name sides in the robot's
-    frame, which a rotated cloud no longer has."""
+    """Place phrases of each of ``place_kinds`` (a point in free space) located per multi-object scene and step, a
+    task SUGAR does not have (0: none)."""
+    place_kinds: tuple[str, ...] = ("side",)
+    """Kinds of place phrase: ``side`` (``the place left of the red cup``; needs ``--prep.no-rotate``: the phrases
+    name sides in the robot's frame, which a rotated cloud no longer has) and ``far_side`` (``the place on the far
+    side of the red cup from the duck``, in any frame)."""
     image_teacher: str | None = None
     """CLIP directory (transformers format) whose features ``sugar-bc image-teacher`` stored in ``single`` and
     ``multi``: cross-modal learning then also regresses them from the [img] token. None: the text teacher only."""
@@ -111,9 +115,17 @@ class PretrainConfig:
         value = self.places_per_scene
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ValueError(f"places_per_scene must be an int >= 0, got {value!r}")
-        if value and self.prep.rotate:
-            raise ValueError("places_per_scene > 0 needs --prep.no-rotate: place phrases name the robot's left, "
-                             "right, front and back, which a cloud rotated about the vertical no longer has")
+        kinds = self.place_kinds
+        if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(PLACE_KINDS):
+            raise ValueError(f"place_kinds must be distinct kinds of {PLACE_KINDS}, got {kinds!r}")
+        if value and "side" in kinds and self.prep.rotate:
+            raise ValueError("side places need --prep.no-rotate: they name the robot's left, right, front and "
+                             "back, which a cloud rotated about the vertical no longer has")
+
+    @property
+    def trained_place_kinds(self) -> tuple[str, ...]:
+        """The kinds of place phrase the run trains on (none without ``places_per_scene``)."""
+        return self.place_kinds if self.places_per_scene else ()
 
     @property
     def stage1_steps(self) -> int:
@@ -185,11 +197,11 @@ def saved_pretrain_config(root: Path) -> PretrainConfig:
     return PretrainConfig.from_dict(json.loads(RunLayout(root).config.read_text())["pretrain"])
 
 
-def corpus_strings(corpora: list[CorpusArrays], prompts: list[str], places: bool = False
+def corpus_strings(corpora: list[CorpusArrays], prompts: list[str], place_kinds: tuple[str, ...] = ()
                    ) -> tuple[set[str], set[str]]:
     sentences, expressions = set(prompts), set()
     for arrays in corpora:
-        more, exprs = arrays.strings(places)
+        more, exprs = arrays.strings(place_kinds)
         sentences |= more
         expressions |= exprs
     return sentences, expressions
@@ -222,7 +234,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     prompts = category_prompts(train_corpora["single"].root)
     encoder = build_text_encoder(config.text)
     bank = TextBank.build(*corpus_strings([*train_corpora.values(), *val_corpora.values()], prompts,
-                                          places=config.places_per_scene > 0), config.text, encoder=encoder)
+                                          place_kinds=config.trained_place_kinds), config.text, encoder=encoder)
     if bank.feature_dim != config.heads.text_teacher_dim:
         config = replace(config, heads=replace(config.heads, text_teacher_dim=bank.feature_dim))
     model_config = model_config_of(config, encoder.feature_dim)
@@ -230,7 +242,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     grouping = GroupingSpec(model_config.num_points, model_config.num_groups, model_config.group_size)
     dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
-                           places_per_scene=config.places_per_scene)
+                           places_per_scene=config.places_per_scene, place_kinds=config.place_kinds)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
     if rank == 0:
         if not resume and layout.root.exists():

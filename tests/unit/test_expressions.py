@@ -8,6 +8,8 @@ import pytest
 from sugar_envs.geometry import ROBOT_BASE_POSITION
 from sugar_envs.scenes.expressions import (
     MIN_VISIBLE_POINTS,
+    PLACE_GAP,
+    PLACE_KINDS,
     POSITION_MARGIN,
     SIZE_RATIO,
     SceneObject,
@@ -15,6 +17,7 @@ from sugar_envs.scenes.expressions import (
     descriptions,
     expression_type,
     place_expressions,
+    place_kind,
     referring_expressions,
 )
 
@@ -129,7 +132,8 @@ def test_descriptions_and_caption_use_the_right_article():
 def test_a_place_lies_beside_its_unique_visible_landmark_on_the_named_side(seed):
     objects = random_scene(np.random.default_rng(seed), 5)
     places = place_expressions(objects)
-    for text, point, landmark_id in places:
+    for text, point, (landmark_id,), kind in places:
+        assert kind == "side" == place_kind(text)
         m = re.fullmatch(r"the place (left of|right of|in front of|behind) (the .+)", text)
         assert m, text
         landmarks = satisfying(m[2], objects)
@@ -141,10 +145,43 @@ def test_a_place_lies_beside_its_unique_visible_landmark_on_the_named_side(seed)
         across = {"left of": dx, "right of": dx, "in front of": dy, "behind": dy}
         assert gap[m[1]] == pytest.approx(0.05) and across[m[1]] == pytest.approx(0), text
         assert point[2] == pytest.approx(o.position[2])
-    named = {o.instance_id for o in objects if o.visible and any(satisfying(t, objects) == [o] for t in
-                                                                  (f"the {o.category}", f"the {o.colour} {o.category}",
-                                                                   f"the {o.colour} object"))}
-    assert len(places) == 4 * len(named)
+    assert len(places) == 4 * len(uniquely_named(objects))
+
+
+def uniquely_named(objects):
+    return {o.instance_id for o in objects if o.visible and any(satisfying(t, objects) == [o] for t in (
+        f"the {o.category}", f"the {o.colour} {o.category}", f"the {o.colour} object"))}
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_a_far_side_place_lies_beyond_its_landmark_on_the_line_from_the_other_object(seed):
+    objects = random_scene(np.random.default_rng(seed), 5)
+    places = [p for p in place_expressions(objects, PLACE_KINDS) if p.kind == "far_side"]
+    assert [p for p in place_expressions(objects, PLACE_KINDS) if p.kind == "side"] == place_expressions(objects)
+    for text, point, (landmark_id, other_id), _ in places:
+        assert place_kind(text) == "far_side"
+        m = re.fullmatch(r"the place on the far side of (the .+) from (the .+)", text)
+        assert m, text
+        landmark, other = satisfying(m[1], objects), satisfying(m[2], objects)
+        assert [o.instance_id for o in landmark + other] == [landmark_id, other_id], text
+        a, b = np.asarray(landmark[0].position), np.asarray(other[0].position)
+        away = (a - b)[:2] / np.linalg.norm((a - b)[:2])
+        offset = np.asarray(point[:2]) - a[:2]
+        assert offset @ away > 0 and abs(offset[0] * away[1] - offset[1] * away[0]) < 1e-12, text
+        # one gap back along the line the point is on the landmark's bounding box
+        on_box = np.abs(offset - PLACE_GAP * away) / (np.asarray(landmark[0].extents[:2]) / 2)
+        assert on_box.max() == pytest.approx(1), text
+        assert point[2] == pytest.approx(a[2])
+    named = uniquely_named(objects)
+    by_id = {o.instance_id: o for o in objects}
+    pairs = [(i, j) for i in named for j in named
+             if i != j and np.hypot(*np.subtract(by_id[i].position[:2], by_id[j].position[:2])) >= POSITION_MARGIN]
+    assert sorted(p.objects for p in places) == sorted(pairs)
+
+
+def test_place_kinds_are_checked():
+    with pytest.raises(ValueError, match="unknown place kinds"):
+        place_expressions(random_scene(np.random.default_rng(0), 3), ("beside",))
 
 
 def test_expression_types_follow_the_grammar():

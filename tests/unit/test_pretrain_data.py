@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from sugar_envs.scenes.expressions import PLACE_KINDS, place_kind
 from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.pretrain import read_samples
 from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
@@ -187,7 +188,7 @@ def test_place_targets_are_the_named_points_in_the_network_frame(place_dataset):
         item = place_dataset[start + i]
         prepared = prepare_sample(multi.sample(i), place_dataset.prep, np.random.default_rng([0, 0, start + i]))
         np.testing.assert_array_equal(item["points"], prepared.points)  # the same draws as the dataset's
-        named = {text: np.asarray(point) for text, point, _ in multi.places(i)}
+        named = {text: np.asarray(point) for text, point, _, _ in multi.places(i)}
         assert 1 <= len(item["place_targets"]) <= 2
         for tokens, target in zip(item["place_tokens"], item["place_targets"], strict=True):
             world = target * prepared.radius + prepared.centre
@@ -225,3 +226,27 @@ def test_text_bank_is_cached_and_reloaded(tmp_path):
     assert torch.equal(again.sentence("a cube"), bank.sentence("a cube"))
     with pytest.raises(KeyError, match="no sentence embedding"):
         bank.sentence("a sphere")
+
+
+def test_each_place_kind_gets_its_phrases_and_the_side_draw_is_unchanged(corpus):
+    cfg = PRESETS["cpu"]
+    arrays = {name: CorpusArrays(sub_corpus(corpus, name)) for name in ("single", "multi")}
+    grouping = GroupingSpec(cfg.num_points, cfg.num_groups, cfg.group_size)
+    both = PretrainDataset(arrays, FakeBank(), grouping, SamplePrepConfig(), seed=0, places_per_scene=1,
+                           place_kinds=PLACE_KINDS)
+    sides = PretrainDataset(arrays, FakeBank(), grouping, SamplePrepConfig(), seed=0, places_per_scene=1)
+    start, size = both.offsets["multi"]
+    far = 0
+    for k in range(start, start + size):
+        item, side_item = both[k], sides[k]
+        kinds = [place_kind(text) for text in item["places"]]
+        assert kinds in (["side", "far_side"], ["side"], ["far_side"], [])
+        # the side phrase is drawn first, as a side-only run draws it
+        assert side_item["places"] == [t for t, kind in zip(item["places"], kinds, strict=True) if kind == "side"]
+        far += kinds.count("far_side")
+        named = {p.text: np.asarray(p.point) for p in arrays["multi"].places(k - start, PLACE_KINDS)}
+        prepared = prepare_sample(arrays["multi"].sample(k - start), both.prep, np.random.default_rng([0, 0, k]))
+        for text, target in zip(item["places"], item["place_targets"], strict=True):
+            world = prepared.rotation @ named[text]
+            np.testing.assert_allclose(target * prepared.radius + prepared.centre, world, atol=1e-9)
+    assert far > 0

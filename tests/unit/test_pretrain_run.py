@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import load_file
 
 from sugar_envs.options import EnvOptions
+from sugar_envs.scenes.expressions import PLACE_KINDS
 from sugar_policy.bc.train import TrainConfig, with_init_lr
 from sugar_policy.cli import main
 from sugar_policy.model.config import PRESETS, TextConfig
@@ -177,8 +178,13 @@ def test_torchrun_two_gloo_ranks_pretrain_identically(corpus, tmp_path):
 def test_a_run_that_grounds_places(corpus, tmp_path):
     with pytest.raises(ValueError, match="no-rotate"):
         replace(config_for(corpus, tmp_path / "bad"), places_per_scene=1)
+    for kinds in [(), ("side", "side"), ("beside",)]:
+        with pytest.raises(ValueError, match="place_kinds"):
+            replace(config_for(corpus, tmp_path / "bad"), place_kinds=kinds)
+    assert replace(config_for(corpus, tmp_path / "far"), places_per_scene=1, place_kinds=("far_side",)).prep.rotate
     out = tmp_path / "places"
-    config = replace(config_for(corpus, out), places_per_scene=2, prep=SamplePrepConfig(rotate=False))
+    config = replace(config_for(corpus, out), places_per_scene=2, place_kinds=PLACE_KINDS,
+                     prep=SamplePrepConfig(rotate=False))
     pretrain(config)
     with open(RunLayout(out).metrics) as handle:
         assert any(row["pla"] for row in csv.DictReader(handle))
@@ -190,7 +196,9 @@ def test_a_run_that_grounds_places(corpus, tmp_path):
     report = evaluate_pretrained(PretrainEvalConfig(checkpoint=str(out), data=str(corpus),
                                                     out=str(tmp_path / "eval.json"), samples=3, grasp_objects=0,
                                                     device="cpu"))
-    assert report["places"]["phrases"] == 3 and report["places"]["error_cm"] > 0
+    places = report["places"]
+    assert places["phrases_side"] == 3 and places["error_cm"] > 0
+    assert places["phrases"] == places["phrases_side"] + places["phrases_far_side"] > 3
     policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(), ("SugarReachTarget-v0",))
     report = load_matching_parameters(policy, out)
     assert "place_offset.0.weight" in report["not_in_model"] and "text_proj.weight" in report["loaded"]
