@@ -139,6 +139,7 @@ class PretrainConfig:
         reject_unknown_keys(cls, values, "pretrain config")
         values = dict(values)
         values["mix"] = tuple(values.get("mix", (2, 1, 1)))
+        values["place_kinds"] = tuple(values.get("place_kinds", ("side",)))  # runs saved before far-side places
         for key, kind in (("prep", SamplePrepConfig), ("loss", PretrainLossConfig), ("heads", PretrainHeadsConfig),
                           ("text", TextConfig)):
             if isinstance(values.get(key), dict):

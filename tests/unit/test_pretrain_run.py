@@ -67,6 +67,10 @@ def test_a_run_writes_checkpoints_metrics_and_validation(run):
         assert 0 <= float(val[-1][name]) <= 1 or name.endswith("xyz")
     saved = json.loads(layout.config.read_text())
     assert PretrainConfig.from_dict(saved["pretrain"]).trainer.steps == 6
+    older = {k: v for k, v in saved["pretrain"].items() if k != "place_kinds"}  # saved before far-side places
+    assert PretrainConfig.from_dict(older) == PretrainConfig.from_dict(saved["pretrain"])
+    far = PretrainConfig.from_dict({**saved["pretrain"], "place_kinds": ["far_side"], "places_per_scene": 1})
+    assert far.place_kinds == ("far_side",) and far == replace(far, place_kinds=("far_side",))
     with pytest.raises(ValueError, match="unknown"):
         PretrainConfig.from_dict({**saved["pretrain"], "colour": 1})
 
