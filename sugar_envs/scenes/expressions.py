@@ -216,9 +216,11 @@ def place_expressions(objects: list[SceneObject], kinds: tuple[str, ...] = ("sid
     if "far_side" in kinds:
         for landmark in landmarks:
             for other in landmarks:
+                if other is landmark:
+                    continue
                 away = np.subtract(landmark.position[:2], other.position[:2])
                 length = float(np.hypot(*away))
-                if other is landmark or length < POSITION_MARGIN:
+                if length < POSITION_MARGIN:
                     continue
                 text = (f"the place {FAR_SIDE_WORDS} {names[landmark.instance_id][0]} from "
                         f"{names[other.instance_id][0]}")
@@ -235,11 +237,6 @@ def beyond_box(landmark: SceneObject, step: tuple[float, float]) -> tuple[float,
     reach = float(np.min(half[along > 0] / along[along > 0])) + PLACE_GAP
     x, y, z = landmark.position
     return (float(x + step[0] * reach), float(y + step[1] * reach), float(z))
-
-
-def place_kind(text: str) -> str:
-    """Which kind of place phrase ``text`` is."""
-    return "far_side" if f" {FAR_SIDE_WORDS} " in f" {text} " else "side"
 
 
 def with_article(words: str) -> str:

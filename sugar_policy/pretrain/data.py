@@ -225,7 +225,7 @@ class PretrainDataset(Dataset):
             count = min(self.places_per_scene, len(choices))
             if count:
                 picked += [choices[int(i)] for i in rng.choice(len(choices), size=count, replace=False)]
-        return {"places": [p.text for p in picked],
+        return {"places": [p.text for p in picked], "place_kinds": [p.kind for p in picked],
                 "place_tokens": [self.bank.expression(p.text) for p in picked],
                 "place_targets": [((prepared.rotation @ np.asarray(p.point)) - prepared.centre) / prepared.radius
                                   for p in picked]}

@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from sugar_envs.files import write_json_atomic
-from sugar_envs.scenes.expressions import EXPRESSION_TYPES, PLACE_KINDS, expression_type, place_kind
+from sugar_envs.scenes.expressions import EXPRESSION_TYPES, PLACE_KINDS, expression_type
 from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
 from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainDataset, sub_corpus
 from sugar_policy.pretrain.losses import rotation_from_6d
@@ -102,7 +102,7 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     grouping = GroupingSpec(mc.num_points, mc.num_groups, mc.group_size)
     dataset = PretrainDataset({"single": single, "multi": multi}, bank, grouping, SamplePrepConfig(rotate=False),
                               VALIDATION_SEED, deterministic=True, places_per_scene=int(places),
-                              place_kinds=place_kinds or ("side",))
+                              place_kinds=place_kinds)
     totals = MetricTotals()
     unseen = heldout_categories(single.root)
     prompt_features = torch.stack([bank.sentence(p) for p in prompts]).to(device)
@@ -122,7 +122,7 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                                     total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
                                     desc="grounding + instances", unit="batch"):
             types = [expression_type(text) for item in items for text in item["expressions"]]
-            kinds = [place_kind(text) for item in items for text in item.get("places", [])]
+            kinds = [kind for item in items for kind in item.get("place_kinds", [])]
             scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, types, kinds)
     report = {
         "recognition": {

@@ -17,7 +17,6 @@ from sugar_envs.scenes.expressions import (
     descriptions,
     expression_type,
     place_expressions,
-    place_kind,
     referring_expressions,
 )
 
@@ -133,7 +132,7 @@ def test_a_place_lies_beside_its_unique_visible_landmark_on_the_named_side(seed)
     objects = random_scene(np.random.default_rng(seed), 5)
     places = place_expressions(objects)
     for text, point, (landmark_id,), kind in places:
-        assert kind == "side" == place_kind(text)
+        assert kind == "side"
         m = re.fullmatch(r"the place (left of|right of|in front of|behind) (the .+)", text)
         assert m, text
         landmarks = satisfying(m[2], objects)
@@ -159,7 +158,6 @@ def test_a_far_side_place_lies_beyond_its_landmark_on_the_line_from_the_other_ob
     places = [p for p in place_expressions(objects, PLACE_KINDS) if p.kind == "far_side"]
     assert [p for p in place_expressions(objects, PLACE_KINDS) if p.kind == "side"] == place_expressions(objects)
     for text, point, (landmark_id, other_id), _ in places:
-        assert place_kind(text) == "far_side"
         m = re.fullmatch(r"the place on the far side of (the .+) from (the .+)", text)
         assert m, text
         landmark, other = satisfying(m[1], objects), satisfying(m[2], objects)

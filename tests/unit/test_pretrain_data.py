@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from sugar_envs.scenes.expressions import PLACE_KINDS, place_kind
+from sugar_envs.scenes.expressions import PLACE_KINDS
 from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.pretrain import read_samples
 from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
@@ -239,7 +239,7 @@ def test_each_place_kind_gets_its_phrases_and_the_side_draw_is_unchanged(corpus)
     far = 0
     for k in range(start, start + size):
         item, side_item = both[k], sides[k]
-        kinds = [place_kind(text) for text in item["places"]]
+        kinds = item["place_kinds"]
         assert kinds in (["side", "far_side"], ["side"], ["far_side"], [])
         # the side phrase is drawn first, as a side-only run draws it
         assert side_item["places"] == [t for t, kind in zip(item["places"], kinds, strict=True) if kind == "side"]
