@@ -1,12 +1,12 @@
 """Keystep env throughput: per task and Panda mesh, median seconds per keystep split into plan / execute /
-observe, and scripted-expert episodes per minute; then, per task, the fusion of recorded camera points with the
-current voxel selection and with the earlier one (``voxel_first_indices_by_rows``) side by side. Prints tables
-and writes JSON.
+observe, and scripted-expert episodes per minute; then, per task, this release's observation against the previous
+release's (the floor drawn, and its fusion, kept below as ``previous_fusion``), alternated on the same env, with
+the cameras' render and the fusion timed apart. Prints tables and writes JSON.
 
     python benchmarks/env_throughput.py --episodes 10 --out outputs/bench/env_throughput.json
 
-Both meshes, and both fusions, run in the same process, task by task, so their ratios are meaningful on a noisy
-machine.
+Both meshes, and both observations, run in the same process, task by task, so their ratios are meaningful on a
+noisy machine.
 """
 
 from __future__ import annotations
@@ -16,9 +16,12 @@ import platform
 import statistics
 import time
 
+import numpy as np
+
 import sugar_envs
+from sugar_envs.base_task import set_drawn
 from sugar_envs.files import write_json_atomic
-from sugar_envs.fusion import voxel_first_indices, voxel_first_indices_by_rows
+from sugar_envs.fusion import TABLE_TOP_Z, FusedCloud, sample_fixed, voxel_first_indices_by_rows
 from sugar_envs.options import EnvOptions
 from sugar_envs.rollout import run_expert
 
@@ -40,29 +43,81 @@ def measure(task_id: str, mesh: str, episodes: int) -> dict:
             "keystep_s": sum(medians.values()), "episodes_per_min": 60 * episodes / elapsed}
 
 
-def measure_fusion(task_id: str, repeats: int) -> dict:
-    """Median seconds to fuse one keystep's camera points (the reset view), current and earlier voxel selection,
-    alternated so that machine noise hits both alike."""
+def previous_voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
+    """The previous release's voxel selection: np.unique over packed keys made from (M, 3) rows."""
+    if voxel_size <= 0 or len(xyz) == 0:
+        return np.arange(len(xyz))
+    keys = np.floor(xyz / voxel_size).astype(np.int64)
+    keys -= keys.min(axis=0)
+    extent = keys.max(axis=0) + 1
+    if np.prod(extent.astype(np.float64)) >= 2.0**62:
+        return voxel_first_indices_by_rows(xyz, voxel_size)
+    _, first = np.unique((keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2], return_index=True)
+    return np.sort(first)
+
+
+def previous_fusion(xyz, rgb, seg, *, workspace_low, workspace_high, num_points, voxel_size, keep_table,
+                    table_margin, rng) -> FusedCloud:
+    """The previous release's ``fuse_points``: a full copy of every array after each step."""
+    keep = (seg != 0) & np.all((xyz >= workspace_low) & (xyz <= workspace_high), axis=1)
+    if not keep_table:
+        keep &= xyz[:, 2] > TABLE_TOP_Z + table_margin
+    xyz, rgb, seg = xyz[keep], rgb[keep], seg[keep]
+    voxels = previous_voxel_first_indices(xyz, voxel_size)
+    xyz, rgb, seg = xyz[voxels], rgb[voxels], seg[voxels]
+    pick = sample_fixed(len(xyz), num_points, rng)
+    return FusedCloud(xyz[pick].astype(np.float32), rgb[pick].astype(np.float32) / 255.0, seg[pick].astype(np.int32))
+
+
+def measure_observation(task_id: str, repeats: int) -> dict:
+    """Median seconds of one observation (the reset scene) with this release's path and the previous one's,
+    alternated so that machine noise hits both alike; also the render and the fusion apart. Checks that both
+    give the same cloud."""
     env = EnvOptions().make(task_id)
     env.reset(seed=10_000)
-    raw = env.unwrapped.camera_points()
-    seconds = {"current": [], "earlier": []}
+    unwrapped = env.unwrapped
+    ground = unwrapped.task.table_scene.ground
+
+    def current():
+        set_drawn(ground, False)
+        start = time.perf_counter()
+        raw = unwrapped.camera_points()
+        rendered = time.perf_counter()
+        cloud = unwrapped.fuse(*raw)
+        return cloud, rendered - start, time.perf_counter() - rendered
+
+    def previous():
+        set_drawn(ground, True)
+        start = time.perf_counter()
+        raw = unwrapped.camera_points()
+        rendered = time.perf_counter()
+        cloud = unwrapped.fuse(*raw, fusion=previous_fusion)
+        return cloud, rendered - start, time.perf_counter() - rendered
+
+    seconds = {f"{name}_{part}": [] for name in ("current", "previous") for part in ("render", "fusion")}
+    same = True
     for _ in range(repeats):
-        for name, voxels in (("current", voxel_first_indices), ("earlier", voxel_first_indices_by_rows)):
-            start = time.perf_counter()
-            env.unwrapped.fuse(*raw, voxel_indices=voxels)
-            seconds[name].append(time.perf_counter() - start)
+        clouds = []
+        for name, observe in (("current", current), ("previous", previous)):
+            cloud, render_s, fusion_s = observe()
+            seconds[f"{name}_render"].append(render_s)
+            seconds[f"{name}_fusion"].append(fusion_s)
+            clouds.append(cloud)
+        same &= all(np.array_equal(getattr(clouds[0], k), getattr(clouds[1], k)) for k in ("xyz", "rgb", "instance_id"))
     env.close()
-    current, earlier = (statistics.median(seconds[k]) for k in ("current", "earlier"))
-    return {"task": task_id, "camera_points": len(raw[0]), "fusion_s": current, "earlier_fusion_s": earlier,
-            "speed_up": earlier / current}
+    medians = {f"{key}_s": statistics.median(values) for key, values in seconds.items()}
+    totals = {name: statistics.median(r + f for r, f in zip(seconds[f"{name}_render"], seconds[f"{name}_fusion"],
+                                                             strict=True)) for name in ("current", "previous")}
+    return {"task": task_id, **medians, "current_s": totals["current"], "previous_s": totals["previous"],
+            "speed_up": totals["previous"] / totals["current"], "same_clouds": bool(same)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--tasks", nargs="*", default=None, help="default: every registered task")
-    parser.add_argument("--fusion-repeats", type=int, default=20, help="timed fusions per task and implementation")
+    parser.add_argument("--observation-repeats", type=int, default=20,
+                        help="timed observations per task, this release's and the previous one's")
     parser.add_argument("--out", default="outputs/bench/env_throughput.json")
     args = parser.parse_args()
     tasks = args.tasks or sugar_envs.task_ids()
@@ -74,15 +129,19 @@ def main() -> None:
         print(f"{r['task']:<24} {r['mesh']:<8} {1000 * r['plan_s']:>8.1f} {1000 * r['execute_s']:>8.1f} "
               f"{1000 * r['observe_s']:>8.1f} {1000 * r['keystep_s']:>10.1f} {r['episodes_per_min']:>7.1f} "
               f"{r['success']:>4}/{r['episodes']}")
-    fusion = [measure_fusion(task, args.fusion_repeats) for task in tasks]
-    print(f"\n{'task':<24} {'fusion ms':>9} {'earlier ms':>10} {'speed-up':>8}")
-    for r in fusion:
-        print(f"{r['task']:<24} {1000 * r['fusion_s']:>9.2f} {1000 * r['earlier_fusion_s']:>10.2f} "
-              f"{r['speed_up']:>7.2f}x")
+    observation = [measure_observation(task, args.observation_repeats) for task in tasks]
+    print(f"\n{'task':<24} {'render ms (prev/now)':>21} {'fusion ms (prev/now)':>21} {'observe ms (prev/now)':>22} "
+          f"{'speed-up':>8} {'same':>5}")
+    for r in observation:
+        print(f"{r['task']:<24} {1000 * r['previous_render_s']:>10.2f} / {1000 * r['current_render_s']:<8.2f} "
+              f"{1000 * r['previous_fusion_s']:>10.2f} / {1000 * r['current_fusion_s']:<8.2f} "
+              f"{1000 * r['previous_s']:>10.2f} / {1000 * r['current_s']:<9.2f} {r['speed_up']:>7.2f}x "
+              f"{str(r['same_clouds']):>5}")
     meta = {"machine": platform.node(), "processor": platform.processor(), "python": platform.python_version(),
             "note": "medians over every keystep of every episode; one process, both meshes back to back per task; "
-                    "fusion: medians over repeats of one recorded view, both implementations alternated"}
-    print(f"wrote {write_json_atomic(args.out, {'meta': meta, 'rows': rows, 'fusion': fusion})}")
+                    "observation: medians over repeats of the reset scene, this release's path and the previous "
+                    "one's alternated on one env"}
+    print(f"wrote {write_json_atomic(args.out, {'meta': meta, 'rows': rows, 'observation': observation})}")
 
 
 if __name__ == "__main__":

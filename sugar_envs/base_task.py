@@ -34,6 +34,16 @@ def set_actor_colour(actor, rgb) -> None:
                 part.material.set_base_color(rgba)
 
 
+def set_drawn(actor, drawn: bool) -> None:
+    """Draw a (single-scene) ManiSkill actor in the cameras' pictures or not; its collision shapes stay."""
+    for entity in actor._objs:
+        body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
+        if drawn:
+            body.enable()
+        else:
+            body.disable()
+
+
 def to_yaw_frame(offset: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """(B, 3) world-frame offsets expressed in a frame turned by ``yaw`` (rad) about the z axis."""
     cos, sin = torch.cos(yaw), torch.sin(yaw)
@@ -49,9 +59,12 @@ class SugarTaskEnv(BaseEnv):
     task_spec: TaskSpec | None = None  # set by register_task (not ``spec``: gymnasium.make sets that one)
 
     def __init__(self, *args, robot_uids: str = ROBOT_UIDS["lowpoly"], image_size: int = 128,
-                 shader_pack: str = "minimal", **kwargs):
+                 shader_pack: str = "minimal", lowest_observed_z: float | None = None, **kwargs):
+        """``lowest_observed_z`` (m, world): no point below it is ever used (the observation's crop box starts
+        there), so a floor below it is not drawn; None draws it (for pictures)."""
         self.image_size = image_size
         self.shader_pack = shader_pack
+        self.lowest_observed_z = lowest_observed_z
         self.variation = 0
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
@@ -89,6 +102,10 @@ class SugarTaskEnv(BaseEnv):
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=0.0)
         with kept_floor_visual():
             self.table_scene.build()
+        floor_z = -self.table_scene.table_height
+        if self.lowest_observed_z is not None and floor_z < self.lowest_observed_z:
+            # every floor pixel would be cropped away, and its 20k-triangle mesh costs about a fifth of the render
+            set_drawn(self.table_scene.ground, False)
         self.build_objects()
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):

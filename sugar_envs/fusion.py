@@ -29,7 +29,12 @@ class FusedCloud:
 
 def crop_mask(xyz: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """(M,) bool: points inside the closed box [low, high]."""
-    return np.all((xyz >= low) & (xyz <= high), axis=1)
+    keep = np.ones(len(xyz), dtype=bool)
+    for axis in range(3):  # one column at a time: ~3x faster than comparing (M, 3) rows and reducing them
+        column = xyz[:, axis]
+        keep &= column >= low[axis]
+        keep &= column <= high[axis]
+    return keep
 
 
 def voxel_first_indices_by_rows(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -45,15 +50,22 @@ def voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
     """Indices (sorted) of the first point falling in each occupied voxel of edge ``voxel_size``."""
     if voxel_size <= 0 or len(xyz) == 0:
         return np.arange(len(xyz))
-    keys = np.floor(xyz / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    extent = keys.max(axis=0) + 1
-    if np.prod(extent.astype(np.float64)) >= 2.0**62:  # too many voxels to number in one int64
+    # keys column by column: min and max of a contiguous column are ~5x faster than reductions over (M, 3) rows
+    keys = [np.floor(xyz[:, axis] / voxel_size).astype(np.int64) for axis in range(3)]
+    lows = [column.min() for column in keys]
+    extent = [int(column.max()) - int(low) + 1 for column, low in zip(keys, lows, strict=True)]
+    if float(extent[0]) * extent[1] * extent[2] >= 2.0**62:  # too many voxels to number in one int64
         return voxel_first_indices_by_rows(xyz, voxel_size)
-    # one int64 per voxel: np.unique on a flat array is ~4x faster than on rows and keeps the same first indices
-    packed = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-    _, first = np.unique(packed, return_index=True)
-    return np.sort(first)
+    packed = ((keys[0] - lows[0]) * extent[1] + (keys[1] - lows[1])) * extent[2] + (keys[2] - lows[2])
+    # one int64 per voxel; a stable sort puts each voxel's first point at the head of its run, and marking the
+    # heads in a mask gives them in index order without np.unique's second sort
+    order = np.argsort(packed, kind="stable")
+    ordered = packed[order]
+    head = np.ones(len(ordered), dtype=bool)
+    np.not_equal(ordered[1:], ordered[:-1], out=head[1:])
+    first = np.zeros(len(xyz), dtype=bool)
+    first[order[head]] = True
+    return np.flatnonzero(first)
 
 
 def sample_fixed(count: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -78,21 +90,20 @@ def fuse_points(
     keep_table: bool,
     table_margin: float,
     rng: np.random.Generator,
-    voxel_indices=voxel_first_indices,
 ) -> FusedCloud:
-    """Fuse raw camera points (M, 3) world xyz, (M, 3) uint8 rgb, (M,) segmentation (0 = no geometry);
-    ``voxel_indices(xyz, voxel_size)`` picks the point kept per voxel (a reference can be passed to compare)."""
+    """Fuse raw camera points (M, 3) world xyz, (M, 3) uint8 rgb, (M,) segmentation (0 = no geometry)."""
     if not (len(xyz) == len(rgb) == len(segmentation)):
         raise ValueError(f"mismatched inputs: {len(xyz)} xyz, {len(rgb)} rgb, {len(segmentation)} ids")
-    keep = (segmentation != 0) & crop_mask(xyz, np.asarray(workspace_low), np.asarray(workspace_high))
+    keep = crop_mask(xyz, np.asarray(workspace_low), np.asarray(workspace_high))
+    keep &= segmentation != 0
     if not keep_table:
         keep &= xyz[:, 2] > TABLE_TOP_Z + table_margin
-    xyz, rgb, segmentation = xyz[keep], rgb[keep], segmentation[keep]
-    voxels = voxel_indices(xyz, voxel_size)
-    xyz, rgb, segmentation = xyz[voxels], rgb[voxels], segmentation[voxels]
-    pick = sample_fixed(len(xyz), num_points, rng)
+    # compose the three selections as indices and gather each array once, at the end
+    chosen = np.flatnonzero(keep)
+    chosen = chosen[voxel_first_indices(xyz[chosen], voxel_size)]
+    chosen = chosen[sample_fixed(len(chosen), num_points, rng)]
     return FusedCloud(
-        xyz=xyz[pick].astype(np.float32),
-        rgb=(rgb[pick].astype(np.float32) / 255.0),
-        instance_id=segmentation[pick].astype(np.int32),
+        xyz=xyz[chosen].astype(np.float32),
+        rgb=(rgb[chosen].astype(np.float32) / 255.0),
+        instance_id=segmentation[chosen].astype(np.int32),
     )

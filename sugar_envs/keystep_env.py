@@ -212,6 +212,7 @@ class KeystepEnv(gymnasium.Env):
             obs_mode="none", reward_mode="none", control_mode="pd_joint_pos",
             robot_uids=ROBOT_UIDS[options.robot_mesh], image_size=config.image_size,
             shader_pack=config.shader_pack,
+            lowest_observed_z=None if self.render_mode == "rgb_array" else float(config.workspace_low[2]),
             sensor_configs=dict(width=config.image_size, height=config.image_size, shader_pack=config.shader_pack),
             sim_backend=options.sim_backend,
             render_backend=options.render_backend or ("gpu" if has_nvidia_device() else "cpu"),
@@ -315,15 +316,14 @@ class KeystepEnv(gymnasium.Env):
                 self._images[uid] = colour
         return np.concatenate(xyz), np.concatenate(rgb), np.concatenate(seg)
 
-    def fuse(self, xyz: np.ndarray, rgb: np.ndarray, segmentation: np.ndarray, **fusion) -> FusedCloud:
+    def fuse(self, xyz: np.ndarray, rgb: np.ndarray, segmentation: np.ndarray, fusion=fuse_points) -> FusedCloud:
         """The observation cloud of raw camera points, with this env's options and the keystep's sampling seed
-        (``fusion`` goes to ``fuse_points``: the benchmark passes a reference voxel selection)."""
-        return fuse_points(
+        (``fusion`` is ``fuse_points`` or a function of its signature: tests and the benchmark pass references)."""
+        return fusion(
             xyz, rgb, segmentation,
             workspace_low=np.asarray(self.config.workspace_low), workspace_high=np.asarray(self.config.workspace_high),
             num_points=self.config.num_points, voxel_size=self.config.voxel_size, keep_table=self.keep_table,
             table_margin=self.config.table_margin, rng=np.random.default_rng([self._episode_seed, self._keystep]),
-            **fusion,
         )
 
     def _capture_cloud(self) -> FusedCloud:

@@ -1,4 +1,5 @@
-"""The fusion gives bit-identical clouds to the earlier voxel selection on every task's recorded camera points."""
+"""The observation cloud is bit-identical to the previous release's fusion of the same camera points, and to the
+observation of an env that draws the floor (one made for pictures), on every task."""
 
 import numpy as np
 import pytest
@@ -6,20 +7,46 @@ import pytest
 pytest.importorskip("sapien")
 
 import sugar_envs  # noqa: E402
-from sugar_envs.fusion import voxel_first_indices_by_rows  # noqa: E402
+from benchmarks.env_throughput import previous_fusion  # noqa: E402
+from sugar_envs.fusion import voxel_first_indices, voxel_first_indices_by_rows  # noqa: E402
 from sugar_envs.options import EnvOptions  # noqa: E402
+from sugar_envs.rollout import run_expert  # noqa: E402
 
 pytestmark = pytest.mark.sim
 
 
 @pytest.mark.parametrize("task_id", sugar_envs.task_ids())
-def test_fused_clouds_equal_those_of_the_row_wise_voxel_selection(task_id):
+def test_fused_clouds_equal_those_of_the_previous_release(task_id):
     env = EnvOptions().make(task_id)
     obs, _ = env.reset(seed=0)
     raw = env.unwrapped.camera_points()
     assert raw[0].shape[0] == 3 * 128 * 128 and raw[1].dtype == np.uint8
-    fast, reference = env.unwrapped.fuse(*raw), env.unwrapped.fuse(*raw, voxel_indices=voxel_first_indices_by_rows)
+    fast, reference = env.unwrapped.fuse(*raw), env.unwrapped.fuse(*raw, fusion=previous_fusion)
     env.close()
     for name in ("xyz", "rgb", "instance_id"):
         assert np.array_equal(getattr(fast, name), getattr(reference, name)), name
+    xyz, seg = raw[0][raw[2] != 0], raw[2][raw[2] != 0]
+    assert np.array_equal(voxel_first_indices(xyz, 0.005), voxel_first_indices_by_rows(xyz, 0.005))
+    assert len(np.unique(seg)) > 3
     assert np.array_equal(np.concatenate([fast.xyz, fast.rgb], axis=1), obs["pointcloud"])  # the same render
+
+
+@pytest.mark.parametrize("task_id", sugar_envs.task_ids())
+def test_an_episode_is_the_same_whether_the_floor_is_drawn_or_not(task_id):
+    """The floor lies below the crop box, so leaving it out of the render changes no observation; an env made for
+    pictures draws it, and the pictures show it."""
+    rollouts, floor_pixels = [], []
+    for render_mode in (None, "rgb_array"):
+        env = EnvOptions().make(task_id, render_mode=render_mode)
+        rollouts.append(run_expert(env, seed=3))
+        _, _, seg = env.unwrapped.camera_points()
+        ground = env.unwrapped.task.table_scene.ground.per_scene_id[0].item()
+        floor_pixels.append(int(np.count_nonzero(seg == ground)))
+        env.close()
+    plain, pictured = rollouts
+    assert floor_pixels[0] == 0 and floor_pixels[1] > 1000, floor_pixels
+    assert len(plain.observations) == len(pictured.observations) > 1
+    for a, b in zip(plain.observations, pictured.observations, strict=True):
+        for key in ("pointcloud", "instance_id", "gripper_pose", "gripper_open", "keystep"):
+            assert np.array_equal(a[key], b[key]), key
+    assert plain.info["success"] == pictured.info["success"]

@@ -85,3 +85,20 @@ def test_packed_voxel_keys_keep_the_first_point_of_each_voxel_like_row_unique():
     huge = np.array([[0.0, 0.0, 0.0], [1e12, 1e12, 1e12], [0.0, 0.0, 0.001]])  # too many voxels to pack
     assert voxel_first_indices(huge, 0.005).tolist() == [0, 1]
     assert voxel_first_indices(np.zeros((0, 3)), 0.005).tolist() == []
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fusion_equals_the_previous_release_on_random_clouds(seed):
+    from benchmarks.env_throughput import previous_fusion
+
+    rng = np.random.default_rng(seed)
+    count = int(rng.integers(50, 20_000))
+    xyz = rng.uniform(-1.3, 1.3, (count, 3)).round(int(rng.integers(2, 5)))  # rounding puts many in one voxel
+    rgb = rng.integers(0, 256, (count, 3)).astype(np.uint8)
+    seg = rng.integers(0, 5, count).astype(np.int32)
+    options = dict(BOX, num_points=int(rng.integers(16, 4096)), voxel_size=[0.0, 0.005, 0.02][seed % 3],
+                   keep_table=bool(seed % 2), table_margin=0.005)
+    ours = fuse_points(xyz, rgb, seg, rng=np.random.default_rng(seed), **options)
+    theirs = previous_fusion(xyz, rgb, seg, rng=np.random.default_rng(seed), **options)
+    for name in ("xyz", "rgb", "instance_id"):
+        assert np.array_equal(getattr(ours, name), getattr(theirs, name)), name
