@@ -1,7 +1,8 @@
 """Keystep env throughput: per task and Panda mesh, median seconds per keystep split into plan / execute /
-observe, and scripted-expert episodes per minute; then, per task, this release's observation against the previous
-release's (the floor drawn, and its fusion, kept below as ``previous_fusion``), alternated on the same env, with
-the cameras' render and the fusion timed apart. Prints tables and writes JSON.
+observe, and scripted-expert episodes per minute, for this release and the previous one (ManiSkill's controller
+setting the drive targets, the floor drawn, and its fusion, kept below as ``previous_fusion``) alternated episode
+by episode on one env; then, per task, both releases' observation of one scene with the cameras' render and the
+fusion timed apart. Prints tables and writes JSON.
 
     python benchmarks/env_throughput.py --episodes 10 --out outputs/bench/env_throughput.json
 
@@ -12,13 +13,17 @@ noisy machine.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import platform
 import statistics
 import time
+from unittest import mock
 
 import numpy as np
 
 import sugar_envs
+from sugar_envs import keystep_env
 from sugar_envs.base_task import set_drawn
 from sugar_envs.files import write_json_atomic
 from sugar_envs.fusion import TABLE_TOP_Z, FusedCloud, sample_fixed, voxel_first_indices_by_rows
@@ -29,18 +34,48 @@ MESHES = ("lowpoly", "full")
 PARTS = ("plan", "execute", "observe")
 
 
-def measure(task_id: str, mesh: str, episodes: int) -> dict:
+RELEASES = ("current", "previous")
+
+
+@contextlib.contextmanager
+def previous_release(env):
+    """Within it, ``env`` keysteps as the previous release did: ManiSkill's controller sets the drive targets,
+    scenes built from the next reset on draw the floor, and the fusion is ``previous_fusion``."""
+    unwrapped = env.unwrapped
+    lowest = unwrapped.task.lowest_observed_z
+    unwrapped.task.lowest_observed_z = None
+    try:
+        with mock.patch.object(keystep_env, "DirectDrive", lambda task: None), \
+                mock.patch.object(unwrapped, "fuse", functools.partial(unwrapped.fuse, fusion=previous_fusion)):
+            yield
+    finally:
+        unwrapped.task.lowest_observed_z = lowest
+
+
+def measure(task_id: str, mesh: str, episodes: int) -> list[dict]:
+    """One row per release: the same expert episodes, one release's then the other's seed by seed (each episode
+    starts in a rebuilt scene, so each is wholly one release's), with identical actions checked."""
     env = EnvOptions(robot_mesh=mesh).make(task_id)
-    env.reset(seed=10_000)  # warm-up: shader compilation, planner caches
-    start = time.perf_counter()
-    rollouts = [run_expert(env, seed) for seed in range(episodes)]
-    elapsed = time.perf_counter() - start
+    run_expert(env, 10_000)  # warm-up: shader compilation, planner caches; the next reset rebuilds the scene
+    rollouts, seconds = {name: [] for name in RELEASES}, dict.fromkeys(RELEASES, 0.0)
+    for seed in range(episodes):
+        for name in RELEASES if seed % 2 == 0 else RELEASES[::-1]:
+            with previous_release(env) if name == "previous" else contextlib.nullcontext():
+                rollout = run_expert(env, seed)
+            rollouts[name].append(rollout)
+            seconds[name] += rollout.seconds
     env.close()
-    timings = [timing for rollout in rollouts for timing in rollout.step_timings]
-    medians = {f"{part}_s": statistics.median(getattr(t, part) for t in timings) for part in PARTS}
-    return {"task": task_id, "mesh": mesh, "episodes": episodes, "success": sum(r.success for r in rollouts),
-            "keysteps": len(timings), **medians,
-            "keystep_s": sum(medians.values()), "episodes_per_min": 60 * episodes / elapsed}
+    for ours, theirs in zip(rollouts["current"], rollouts["previous"], strict=True):
+        if len(ours.actions) != len(theirs.actions) or not all(map(np.array_equal, ours.actions, theirs.actions)):
+            raise RuntimeError(f"{task_id}: the two releases' expert episodes differ")
+    rows = []
+    for name in RELEASES:
+        timings = [timing for rollout in rollouts[name] for timing in rollout.step_timings]
+        medians = {f"{part}_s": statistics.median(getattr(t, part) for t in timings) for part in PARTS}
+        rows.append({"task": task_id, "mesh": mesh, "release": name, "episodes": episodes,
+                     "success": sum(r.success for r in rollouts[name]), "keysteps": len(timings), **medians,
+                     "keystep_s": sum(medians.values()), "episodes_per_min": 60 * episodes / seconds[name]})
+    return rows
 
 
 def previous_voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -121,14 +156,13 @@ def main() -> None:
     parser.add_argument("--out", default="outputs/bench/env_throughput.json")
     args = parser.parse_args()
     tasks = args.tasks or sugar_envs.task_ids()
-    rows = [measure(task, mesh, args.episodes) for task in tasks for mesh in MESHES]
-    header = (f"{'task':<24} {'mesh':<8} {'plan ms':>8} {'exec ms':>8} {'obs ms':>8} {'keystep ms':>10} "
-              f"{'ep/min':>7} {'success':>8}")
-    print(header)
+    rows = [row for task in tasks for mesh in MESHES for row in measure(task, mesh, args.episodes)]
+    print(f"{'task':<24} {'mesh':<8} {'release':<9} {'plan ms':>8} {'exec ms':>8} {'obs ms':>8} {'keystep ms':>10} "
+          f"{'ep/min':>7} {'success':>8}")
     for r in rows:
-        print(f"{r['task']:<24} {r['mesh']:<8} {1000 * r['plan_s']:>8.1f} {1000 * r['execute_s']:>8.1f} "
-              f"{1000 * r['observe_s']:>8.1f} {1000 * r['keystep_s']:>10.1f} {r['episodes_per_min']:>7.1f} "
-              f"{r['success']:>4}/{r['episodes']}")
+        print(f"{r['task']:<24} {r['mesh']:<8} {r['release']:<9} {1000 * r['plan_s']:>8.1f} "
+              f"{1000 * r['execute_s']:>8.1f} {1000 * r['observe_s']:>8.1f} {1000 * r['keystep_s']:>10.1f} "
+              f"{r['episodes_per_min']:>7.1f} {r['success']:>4}/{r['episodes']}")
     observation = [measure_observation(task, args.observation_repeats) for task in tasks]
     print(f"\n{'task':<24} {'render ms (prev/now)':>21} {'fusion ms (prev/now)':>21} {'observe ms (prev/now)':>22} "
           f"{'speed-up':>8} {'same':>5}")
@@ -138,7 +172,8 @@ def main() -> None:
               f"{1000 * r['previous_s']:>10.2f} / {1000 * r['current_s']:<9.2f} {r['speed_up']:>7.2f}x "
               f"{str(r['same_clouds']):>5}")
     meta = {"machine": platform.node(), "processor": platform.processor(), "python": platform.python_version(),
-            "note": "medians over every keystep of every episode; one process, both meshes back to back per task; "
+            "note": "medians over every keystep of every episode; one process, both meshes back to back per task, "
+                    "this release's episodes and the previous one's alternated seed by seed; "
                     "observation: medians over repeats of the reset scene, this release's path and the previous "
                     "one's alternated on one env"}
     print(f"wrote {write_json_atomic(args.out, {'meta': meta, 'rows': rows, 'observation': observation})}")

@@ -21,6 +21,7 @@ from gymnasium import spaces
 
 from sugar_envs.actions import parse_action
 from sugar_envs.cameras import CAMERA_UIDS
+from sugar_envs.drive import DirectDrive
 from sugar_envs.fusion import FusedCloud, fuse_points
 from sugar_envs.observation import MAX_KEYSTEPS, is_int, observation_space
 from sugar_envs.options import EnvOptions
@@ -107,6 +108,7 @@ class KeystepEnv(gymnasium.Env):
         self._gripper_open = True
         self._episode_over: str | None = "the env has not been reset"
         self._physics_stepped = False  # since the scene was built
+        self._drive: DirectDrive | None = None
         self._images: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ gymnasium API
@@ -125,6 +127,7 @@ class KeystepEnv(gymnasium.Env):
         # starts in a rebuilt scene (~25 ms more), so it depends only on its seed
         rebuild, self._physics_stepped = self._physics_stepped, False
         self.task.reset(seed=self._episode_seed, options={"variation": int(variation), "reconfigure": rebuild})
+        self._drive = None if self.task.gpu_sim_enabled else DirectDrive(self.task)  # a rebuild makes new joints
         self._keystep = 0
         self._gripper_open = True
         self._episode_over = None
@@ -252,6 +255,9 @@ class KeystepEnv(gymnasium.Env):
 
     def _control(self, arm_qpos: np.ndarray) -> None:
         self._physics_stepped = True
+        if self._drive is not None:
+            self._drive.step(arm_qpos, self._gripper_command())
+            return
         action = np.concatenate([arm_qpos[:7], [self._gripper_command()]]).astype(np.float32)
         self.task._step_action(torch.from_numpy(action)[None])
 
