@@ -21,6 +21,7 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from sugar_envs.cameras import shoulder_camera_configs
 from sugar_envs.ground import kept_floor_visual
 from sugar_envs.registry import TaskSpec
+from sugar_envs.render_lut import skip_brdf_lut
 from sugar_envs.robot import BASE_POSE, REST_QPOS, ROBOT_UIDS
 
 
@@ -94,6 +95,13 @@ class SugarTaskEnv(BaseEnv):
     @property
     def _default_sensor_configs(self):
         return shoulder_camera_configs(self.image_size, self.shader_pack)
+
+    def _setup_sensors(self, options: dict):
+        super()._setup_sensors(options)
+        if self.shader_pack == "minimal":
+            for sensor in self._sensors.values():
+                for camera in sensor.camera._render_cameras:
+                    skip_brdf_lut(camera)
 
     def _load_agent(self, options: dict):
         super()._load_agent(options, BASE_POSE)

@@ -26,6 +26,7 @@ import sapien  # noqa: E402  (after the Vulkan configuration)
 from transforms3d.euler import euler2quat  # noqa: E402
 
 from sugar_envs.assets import grip_material  # noqa: E402
+from sugar_envs.render_lut import skip_brdf_lut  # noqa: E402
 from sugar_envs.scenes.catalogue import CatalogueObject, extents, mesh_path  # noqa: E402
 from sugar_envs.shapes import CYLINDER_UPRIGHT, add_disc, add_tube, cone_mesh_file, tube_mesh_file  # noqa: E402
 
@@ -283,6 +284,8 @@ class RenderStage:
         self.last_id = table_builder(self.scene, visual=True).build_kinematic(name="table").per_scene_id
         self.cameras = [self.scene.add_camera(f"camera_{k}", self.image_size, self.image_size, SHOULDER_FOV, 0.01,
                                               4.0) for k in range(MAX_CAMERAS)]
+        for camera in self.cameras:
+            skip_brdf_lut(camera)
         self.pool: OrderedDict[str, sapien.Entity] = OrderedDict()
         self.shown: list[sapien.Entity] = []
         """The visuals posed for the last picture (all others are parked)."""

@@ -50,3 +50,31 @@ def test_an_episode_is_the_same_whether_the_floor_is_drawn_or_not(task_id):
         for key in ("pointcloud", "instance_id", "gripper_pose", "gripper_open", "keystep"):
             assert np.array_equal(a[key], b[key]), key
     assert plain.info["success"] == pictured.info["success"]
+
+
+def test_the_placeholder_brdf_table_changes_no_picture(monkeypatch):
+    """The cameras bind a 1 x 1 placeholder for SAPIEN's BRDF table (whose computation is most of a process's
+    start-up on lavapipe); the minimal shader never samples it, so the pictures equal those with SAPIEN's table."""
+    from sugar_envs import base_task
+    from sugar_envs.cameras import CAMERA_UIDS
+
+    def pictures(env) -> list[np.ndarray]:
+        env.reset(seed=4)
+        task = env.unwrapped.task
+        task.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+        cameras = [task.scene.sensors[uid].camera._render_cameras[0] for uid in CAMERA_UIDS]
+        for camera in cameras:
+            camera.take_picture()
+        return [camera.get_picture(name) for camera in cameras for name in ("Color", "PositionSegmentation")]
+
+    bound = []
+    original = base_task.skip_brdf_lut
+    monkeypatch.setattr(base_task, "skip_brdf_lut", lambda camera: bound.append(camera) or original(camera))
+    with_placeholder = pictures(EnvOptions().make("SugarStackWine-v0"))
+    assert len(bound) == len(CAMERA_UIDS)
+    monkeypatch.setattr(base_task, "skip_brdf_lut", lambda camera: None)
+    with_sapiens_table = pictures(EnvOptions().make("SugarStackWine-v0"))  # computes the table: seconds
+    assert len(with_placeholder) == len(with_sapiens_table) == 2 * len(CAMERA_UIDS)
+    for ours, theirs in zip(with_placeholder, with_sapiens_table, strict=True):
+        assert ours.shape == theirs.shape and np.array_equal(ours, theirs)
+    assert len(np.unique(with_placeholder[0][..., :3].reshape(-1, 3), axis=0)) > 20  # a real picture
