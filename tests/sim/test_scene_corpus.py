@@ -128,9 +128,12 @@ def command(root, grasp_cache):
 
 
 # The CLI, with the sample after the first shard's first one pausing the process (SIGSTOP), so the test stops it
-# at a known point: shard 0 written, shard 1 half made. Polling for a shard instead raced the generator.
+# at a known point: shard 0 written, shard 1 half made. Polling for a shard instead raced the generator. A test run
+# started in the background by a non-interactive shell inherits an ignored SIGINT, which Python then keeps: the run
+# restores Python's own handler, so that SIGINT is a user's Ctrl-C in any case.
 PAUSED_RUN = f"""
 import os, signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import sugar_envs.scenes.corpus as corpus
 from sugar_policy.cli import main
 make_sample = corpus.make_sample
