@@ -120,9 +120,10 @@ def evaluate_task(policy: SugarPolicy, task_id: str, episodes: int, seed: int, v
 _worker: dict = {}
 
 
-SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-"""One core per process when several evaluate: lavapipe and OpenMP otherwise each spread over every core and the
-processes thrash (as in ``sugar-bc collect``). Rendering gives the same pixels with any thread count."""
+SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+"""One core per process when several evaluate: lavapipe, OpenMP and OpenBLAS otherwise each spread over every core
+and the processes thrash (as in ``sugar-bc collect``; OpenBLAS's threads cost a two-worker evaluation ~8%).
+Rendering gives the same pixels with any thread count, and OpenBLAS the same products."""
 
 
 def _init_worker(policy_dir: str, device: str) -> None:
@@ -208,12 +209,16 @@ class _Feeder(threading.Thread):
 @contextlib.contextmanager
 def _single_threaded_env():
     """``SINGLE_THREAD_ENV`` (where unset) for the spawned workers, and for this process's renderer unless it
-    started earlier (its thread count is then fixed); the previous values come back afterwards."""
+    started earlier (its thread count is then fixed) and its OpenBLAS (already loaded, so limited at run time);
+    the previous values come back afterwards."""
+    from threadpoolctl import threadpool_limits
+
     saved = {key: os.environ.get(key) for key in SINGLE_THREAD_ENV}
     for key, value in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(key, value)
     try:
-        yield
+        with threadpool_limits(limits=int(os.environ["OPENBLAS_NUM_THREADS"]), user_api="blas"):  # numpy's, loaded
+            yield
     finally:
         for key, value in saved.items():
             if value is None:

@@ -2,6 +2,8 @@
 collection hold identical arrays; per-episode evaluation results do not change when the episode range is split
 or reordered."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -78,3 +80,24 @@ def test_a_failing_episode_stops_the_evaluation_with_its_error_whichever_process
     order = ["SugarNoSuchTask-v0", *tasks] if bad_first else [*tasks, "SugarNoSuchTask-v0"]
     with pytest.raises(Exception, match="NoSuchTask"):
         evaluate_tasks(policy, order, 2, 200, {task: [0] for task in order}, workers=2)
+
+
+def test_evaluating_processes_get_one_thread_each_and_the_caller_gets_its_settings_back(monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    from sugar_policy.bc.evaluate import SINGLE_THREAD_ENV, _single_threaded_env
+
+    def blas_threads() -> list[int]:
+        return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")  # a user's choice is kept
+    monkeypatch.delenv("LP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    before = blas_threads()
+    with _single_threaded_env():
+        assert os.environ["LP_NUM_THREADS"] == os.environ["OPENBLAS_NUM_THREADS"] == "1"
+        assert os.environ["OMP_NUM_THREADS"] == "2"
+        assert blas_threads() and set(blas_threads()) == {1}  # numpy's, already loaded in this process
+    assert blas_threads() == before
+    assert os.environ["OMP_NUM_THREADS"] == "2" and "LP_NUM_THREADS" not in os.environ
+    assert set(SINGLE_THREAD_ENV) == {"LP_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"}
