@@ -26,7 +26,7 @@ import sugar_envs
 from sugar_envs import keystep_env
 from sugar_envs.base_task import set_drawn
 from sugar_envs.files import write_json_atomic
-from sugar_envs.fusion import TABLE_TOP_Z, FusedCloud, sample_fixed, voxel_first_indices_by_rows
+from sugar_envs.fusion import TABLE_TOP_Z, FusedCloud, fuse_points, sample_fixed, voxel_first_indices_by_rows
 from sugar_envs.options import EnvOptions
 from sugar_envs.rollout import run_expert
 
@@ -113,28 +113,22 @@ def measure_observation(task_id: str, repeats: int) -> dict:
     unwrapped = env.unwrapped
     ground = unwrapped.task.table_scene.ground
 
-    def current():
-        set_drawn(ground, False)
+    def observe(floor_drawn: bool, fusion) -> tuple[FusedCloud, float, float]:
+        """One observation of the scene: the cloud, the render's and the fusion's seconds."""
+        set_drawn(ground, floor_drawn)
         start = time.perf_counter()
         raw = unwrapped.camera_points()
         rendered = time.perf_counter()
-        cloud = unwrapped.fuse(*raw)
+        cloud = unwrapped.fuse(*raw, fusion=fusion)
         return cloud, rendered - start, time.perf_counter() - rendered
 
-    def previous():
-        set_drawn(ground, True)
-        start = time.perf_counter()
-        raw = unwrapped.camera_points()
-        rendered = time.perf_counter()
-        cloud = unwrapped.fuse(*raw, fusion=previous_fusion)
-        return cloud, rendered - start, time.perf_counter() - rendered
-
-    seconds = {f"{name}_{part}": [] for name in ("current", "previous") for part in ("render", "fusion")}
+    releases = {"current": (False, fuse_points), "previous": (True, previous_fusion)}
+    seconds = {f"{name}_{part}": [] for name in releases for part in ("render", "fusion")}
     same = True
     for _ in range(repeats):
         clouds = []
-        for name, observe in (("current", current), ("previous", previous)):
-            cloud, render_s, fusion_s = observe()
+        for name, (floor_drawn, fusion) in releases.items():
+            cloud, render_s, fusion_s = observe(floor_drawn, fusion)
             seconds[f"{name}_render"].append(render_s)
             seconds[f"{name}_fusion"].append(fusion_s)
             clouds.append(cloud)
@@ -142,7 +136,7 @@ def measure_observation(task_id: str, repeats: int) -> dict:
     env.close()
     medians = {f"{key}_s": statistics.median(values) for key, values in seconds.items()}
     totals = {name: statistics.median(r + f for r, f in zip(seconds[f"{name}_render"], seconds[f"{name}_fusion"],
-                                                             strict=True)) for name in ("current", "previous")}
+                                                             strict=True)) for name in releases}
     return {"task": task_id, **medians, "current_s": totals["current"], "previous_s": totals["previous"],
             "speed_up": totals["previous"] / totals["current"], "same_clouds": bool(same)}
 
