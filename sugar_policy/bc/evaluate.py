@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from sugar_envs.catalog import task_sources
+from sugar_envs.collection import collection_deferred
 from sugar_envs.files import write_json_atomic
 from sugar_policy.model.policy import SugarPolicy
 
@@ -133,46 +134,43 @@ def _init_worker(policy_dir: str, device: str) -> None:
         os.environ.setdefault(key, value)
 
     torch.set_num_threads(1)  # as the parent: the policy's arithmetic must not depend on --workers
-    _worker.update(policy=SugarPolicy.from_pretrained(policy_dir, device), envs={})
+    deferred = contextlib.ExitStack()  # held for the process's life: its exit frees what the closes leave
+    deferred.enter_context(collection_deferred())
+    _worker.update(policy=SugarPolicy.from_pretrained(policy_dir, device), envs={}, deferred=deferred)
 
 
 def _episode_job(task_id: str, episode_seed: int, variation: int, record: bool, out: str | None) -> dict:
     envs, policy = _worker["envs"], _worker["policy"]
+    for key in [key for key in envs if key[0] != task_id]:  # a process never comes back to a task it has left
+        envs.pop(key).close()
     key = (task_id, record)
     if key not in envs:
         envs[key] = policy.env_options.make(task_id, render_mode="rgb_array" if record else None)
     return run_episode(policy, envs[key], task_id, episode_seed, variation, record, Path(out) if out else None)
 
 
-def _chunk_job(chunk: list[tuple]) -> list[tuple[tuple[str, int], dict]]:
-    """Consecutive episodes of one task in one worker (the task's env is built once there), keyed (task, seed)."""
-    return [(job[:2], _episode_job(*job)) for job in chunk]
+def _keyed_episode_job(job: tuple) -> tuple[tuple[str, int], dict]:
+    return job[:2], _episode_job(*job)
 
 
-def task_chunks(jobs: list[tuple], workers: int, episode_cost: dict[str, float] | None = None) -> list[list[tuple]]:
-    """Each task's episodes in as few consecutive chunks as keep ``workers`` busy (about two chunks per worker),
-    the costliest first (``episode_cost[task]`` per episode, default 1), so that the last chunks to finish are
-    short ones and no process idles long at the end."""
-    tasks = list(dict.fromkeys(job[0] for job in jobs))
-    pieces = max(1, -(-2 * workers // len(tasks)))
-    chunks = []
-    for task in tasks:
-        mine = [job for job in jobs if job[0] == task]
-        size = -(-len(mine) // pieces)
-        chunks.extend(mine[i:i + size] for i in range(0, len(mine), size))
+def episode_order(jobs: list[tuple], episode_cost: dict[str, float] | None = None) -> list[tuple]:
+    """The order the processes take episodes in, one at a time: every task's episodes together, the costliest task
+    first (``episode_cost[task]`` per episode, default 1). Taking one episode at a time, no process idles longer
+    than one episode at the end; with a task's episodes together, a process that moves on to the next task never
+    needs the last one's env again (building a task's env costs ~0.1 s once a process has built one)."""
     cost = episode_cost or {}
-    return sorted(chunks, key=lambda chunk: -len(chunk) * cost.get(chunk[0][0], 1.0))  # stable: ties keep order
+    return sorted(jobs, key=lambda job: -cost.get(job[0], 1.0))  # stable: a task's episodes stay together
 
 
-class _ChunkQueue:
-    """Chunks handed out one at a time to this process and to the feeder thread; ``stop`` hands out no more."""
+class _JobQueue:
+    """Episodes handed out one at a time to this process and to the feeder thread; ``stop`` hands out no more."""
 
-    def __init__(self, chunks: list[list[tuple]]):
-        self._chunks, self._lock, self._stopped = iter(chunks), threading.Lock(), False
+    def __init__(self, jobs: list[tuple]):
+        self._jobs, self._lock, self._stopped = iter(jobs), threading.Lock(), False
 
-    def take(self) -> list[tuple] | None:
+    def take(self) -> tuple | None:
         with self._lock:
-            return None if self._stopped else next(self._chunks, None)
+            return None if self._stopped else next(self._jobs, None)
 
     def stop(self) -> None:
         with self._lock:
@@ -180,10 +178,10 @@ class _ChunkQueue:
 
 
 class _Feeder(threading.Thread):
-    """Keeps one chunk in flight per spawned worker until the queue is empty; results and the first error are
+    """Keeps one episode in flight per spawned worker until the queue is empty; results and the first error are
     kept for the main thread."""
 
-    def __init__(self, pool, queue: _ChunkQueue, workers: int, bar):
+    def __init__(self, pool, queue: _JobQueue, workers: int, bar):
         super().__init__(daemon=True)
         self.pool, self.queue, self.workers, self.bar = pool, queue, workers, bar
         self.results: list = []
@@ -193,14 +191,14 @@ class _Feeder(threading.Thread):
         try:
             flying = set()
             while True:
-                while len(flying) < self.workers and (chunk := self.queue.take()) is not None:
-                    flying.add(self.pool.submit(_chunk_job, chunk))
+                while len(flying) < self.workers and (job := self.queue.take()) is not None:
+                    flying.add(self.pool.submit(_keyed_episode_job, job))
                 if not flying:
                     return
                 done, flying = wait(flying, return_when=FIRST_COMPLETED)
                 for future in done:
                     self.results.append(future.result())
-                    self.bar.update(len(self.results[-1]))
+                    self.bar.update(1)
         except BaseException as error:  # noqa: BLE001  (re-raised in the main thread)
             self.queue.stop()
             self.error = error
@@ -227,20 +225,20 @@ def _single_threaded_env():
                 os.environ[key] = value
 
 
-def _run_here(chunk: list[tuple], bar) -> list:
-    out = [(job[:2], _episode_job(*job)) for job in chunk]
-    bar.update(len(chunk))
-    return out
+def _run_here(job: tuple, bar) -> tuple[tuple[str, int], dict]:
+    result = _keyed_episode_job(job)
+    bar.update(1)
+    return result
 
 
-def _run_chunks(chunks: list[list[tuple]], workers: int, policy: SugarPolicy, bar):
-    """Yield every chunk's results. This process takes chunks itself while ``workers - 1`` spawned processes start
-    up and take the others: a spawned worker needs seconds (imports, policy, text encoder) before its first
-    episode, time in which this process, which already holds the policy, would otherwise idle."""
-    queue = _ChunkQueue(chunks)
+def _run_jobs(jobs: list[tuple], workers: int, policy: SugarPolicy, bar):
+    """Yield every episode's keyed result. This process takes episodes itself while ``workers - 1`` spawned
+    processes start up and take the others: a spawned worker needs seconds (imports, policy, text encoder) before
+    its first episode, time in which this process, which already holds the policy, would otherwise idle."""
+    queue = _JobQueue(jobs)
     if workers == 1:
-        while (chunk := queue.take()) is not None:
-            yield _run_here(chunk, bar)
+        while (job := queue.take()) is not None:
+            yield _run_here(job, bar)
         return
     context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
     with _single_threaded_env(), ProcessPoolExecutor(
@@ -249,8 +247,8 @@ def _run_chunks(chunks: list[list[tuple]], workers: int, policy: SugarPolicy, ba
         feeder = _Feeder(pool, queue, workers - 1, bar)
         feeder.start()
         try:
-            while feeder.error is None and (chunk := queue.take()) is not None:
-                yield _run_here(chunk, bar)
+            while feeder.error is None and (job := queue.take()) is not None:
+                yield _run_here(job, bar)
         except BaseException:
             queue.stop()  # the spawned workers finish what they hold and take nothing more
             raise
@@ -265,9 +263,9 @@ def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: i
                    variations: dict[str, list[int]], record: int = 0, out: Path | None = None,
                    commit: str = "unknown", workers: int = 1) -> list[dict]:
     """Every task's ``evaluate_task`` report, the episodes spread over ``workers`` processes: this one and
-    ``workers - 1`` spawned ones (each loads the policy from its saved directory); every process keeps one env per
-    task. Episodes depend only on their seed, and the policy runs on one thread in every process, so the results
-    are those of ``workers=1``, episode by episode."""
+    ``workers - 1`` spawned ones (each loads the policy from its saved directory); every process keeps the env of
+    the task it is on and closes it when it moves on. Episodes depend only on their seed, and the policy runs on one
+    thread in every process, so the results are those of ``workers=1``, episode by episode."""
     import torch
     from tqdm import tqdm
 
@@ -279,17 +277,19 @@ def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: i
     bar = tqdm(total=len(jobs), desc="eval", unit="episode")
     # an episode that fails runs to the task's keystep limit: the limit is the best cost guess before running
     limits = {task: source.keystep_limit for task, source in task_sources().items()}
-    chunks = task_chunks(jobs, workers, limits) if workers > 1 else [jobs]
+    jobs = episode_order(jobs, limits) if workers > 1 else jobs
     if workers > 1 and policy.source is None:
         raise ValueError("evaluating with workers > 1 needs a saved policy (its directory is what workers load)")
     results: dict[tuple[str, int], dict] = {}
     _worker.update(policy=policy, envs={})
     try:
-        for done in _run_chunks(chunks, workers, policy, bar):
-            results.update(done)
+        with collection_deferred():  # one collection for all the envs this process closes
+            try:
+                results.update(_run_jobs(jobs, workers, policy, bar))
+            finally:
+                for env in _worker["envs"].values():
+                    env.close()
     finally:
-        for env in _worker["envs"].values():
-            env.close()
         _worker.clear()
     bar.close()
     return [task_report(policy, task, variations[task], [results[(task, seed + i)] for i in range(episodes)],

@@ -60,16 +60,37 @@ def test_eval_with_two_workers_gives_the_results_of_one(tmp_path):
     assert (tmp_path / "eval" / "SugarPushButton-v0.json").exists()
 
 
-def test_task_chunks_keep_a_task_together_and_every_worker_busy():
-    from sugar_policy.bc.evaluate import task_chunks
+def test_episodes_are_taken_a_task_at_a_time_costliest_task_first():
+    from sugar_policy.bc.evaluate import episode_order
 
-    jobs = [(task, 200 + i, 0, False, None) for task in "abc" for i in range(6)]
-    chunks = task_chunks(jobs, 2)
-    assert sorted(job for chunk in chunks for job in chunk) == sorted(jobs)
-    assert all(len({job[0] for job in chunk}) == 1 for chunk in chunks) and len(chunks) >= 4
-    assert [len(c) for c in task_chunks(jobs, 1)] == [6, 6, 6]
-    costly_first = task_chunks(jobs, 1, {"a": 1.0, "b": 5.0, "c": 2.0})
-    assert [chunk[0][0] for chunk in costly_first] == ["b", "c", "a"]
+    jobs = [(task, 200 + i, 0, False, None) for task in "abc" for i in range(3)]
+    order = episode_order(jobs, {"a": 1.0, "b": 5.0, "c": 2.0})
+    assert [job[0] for job in order] == list("bbbcccaaa")
+    assert [job[1] for job in order] == [200, 201, 202] * 3
+    assert episode_order(jobs) == jobs
+
+
+def test_a_process_closes_the_env_of_a_task_it_has_left(monkeypatch):
+    from types import SimpleNamespace
+
+    from sugar_policy.bc import evaluate
+
+    made, closed = [], []
+
+    def make(task_id, render_mode=None):
+        made.append((task_id, render_mode))
+        return SimpleNamespace(close=lambda: closed.append((task_id, render_mode)))
+
+    monkeypatch.setattr(evaluate, "run_episode", lambda policy, env, task_id, seed, *rest: {"seed": seed})
+    monkeypatch.setitem(evaluate._worker, "policy", SimpleNamespace(env_options=SimpleNamespace(make=make)))
+    monkeypatch.setitem(evaluate._worker, "envs", {})
+    for task, seed, record in (("a", 0, True), ("a", 1, False), ("a", 2, False), ("b", 0, False)):
+        evaluate._episode_job(task, seed, 0, record, None)
+        if task == "a":
+            assert not closed
+    assert made == [("a", "rgb_array"), ("a", None), ("b", None)]
+    assert sorted(closed, key=str) == [("a", "rgb_array"), ("a", None)]
+    assert list(evaluate._worker["envs"]) == [("b", False)]
 
 
 @pytest.mark.parametrize("bad_first", [True, False])

@@ -125,3 +125,24 @@ def test_a_rebuilt_scene_gets_the_same_floor_without_remaking_its_mesh(monkeypat
     for a, b in zip(first[:3], rebuilt[:3], strict=True):
         assert np.array_equal(a, b)
     assert first[3] == rebuilt[3] and first[4] == rebuilt[4] and len(first[4]) == 1
+
+
+def test_closing_envs_inside_collection_deferred_collects_once(monkeypatch):
+    """A task env's close runs a full collection (what the skipped rebuild collections left), except inside
+    ``collection_deferred``, which runs one for all the envs closed in it."""
+    import gc
+
+    from sugar_envs.collection import collection_deferred
+
+    envs = [gymnasium.make(task) for task in ("SugarReachTarget-v0", "SugarPushButton-v0", "SugarPickLift-v0")]
+    for env in envs:
+        env.reset(seed=0)
+    collections = []
+    monkeypatch.setattr(gc, "collect", lambda *args: collections.append(args) or 0)
+    envs[0].close()
+    assert len(collections) == 1
+    with collection_deferred():
+        envs[1].close()
+        envs[2].close()
+        assert len(collections) == 1
+    assert len(collections) == 2

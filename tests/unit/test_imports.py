@@ -12,7 +12,7 @@ def test_pure_modules_the_task_list_and_the_policy_side_load_no_simulator():
         "import gymnasium\n"
         "import sugar_envs, sugar_envs.actions, sugar_envs.cache, sugar_envs.catalog, sugar_envs.fusion\n"
         "import sugar_envs.geometry, sugar_envs.observation, sugar_envs.options, sugar_envs.registry\n"
-        "import sugar_envs.rollout, sugar_envs.sampling\n"
+        "import sugar_envs.rollout, sugar_envs.sampling, sugar_envs.collection\n"
         "import sugar_policy.model, sugar_policy.trainer, sugar_policy.bc.dataset, sugar_policy.bc.train\n"
         "import sugar_policy.bc.heldout, sugar_policy.cli, sugar_policy.pretrain, sugar_policy.pretrain.batch\n"
         "import sugar_policy.pretrain.losses, sugar_policy.pretrain.model\n"
