@@ -19,7 +19,7 @@ from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 
 from sugar_envs.cameras import shoulder_camera_configs
-from sugar_envs.collection import close_collects, skipped_collection
+from sugar_envs.collection import collect_after_close
 from sugar_envs.ground import kept_floor_visual
 from sugar_envs.registry import TaskSpec
 from sugar_envs.render_lut import skip_brdf_lut
@@ -91,10 +91,7 @@ class SugarTaskEnv(BaseEnv):
 
     def close(self):
         super().close()
-        if close_collects():
-            gc.collect()  # what the skipped collections left
-        else:
-            skipped_collection()
+        collect_after_close()  # what the skipped rebuild collections left
 
     @property
     def _default_sensor_configs(self):

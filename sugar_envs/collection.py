@@ -18,12 +18,13 @@ class _State:
     """Whether a close inside it skipped its collection."""
 
 
-def close_collects() -> bool:
-    return _State.depth == 0
-
-
-def skipped_collection() -> None:
-    _State.skipped = True
+def collect_after_close() -> None:
+    """What a task env's ``close`` runs last: a full collection now, or inside ``collection_deferred`` one on
+    leaving it."""
+    if _State.depth:
+        _State.skipped = True
+    else:
+        gc.collect()
 
 
 @contextlib.contextmanager

@@ -282,15 +282,13 @@ def evaluate_tasks(policy: SugarPolicy, tasks: list[str], episodes: int, seed: i
         raise ValueError("evaluating with workers > 1 needs a saved policy (its directory is what workers load)")
     results: dict[tuple[str, int], dict] = {}
     _worker.update(policy=policy, envs={})
-    try:
-        with collection_deferred():  # one collection for all the envs this process closes
-            try:
-                results.update(_run_jobs(jobs, workers, policy, bar))
-            finally:
-                for env in _worker["envs"].values():
-                    env.close()
-    finally:
-        _worker.clear()
+    with collection_deferred():  # one collection for all the envs this process closes
+        try:
+            results.update(_run_jobs(jobs, workers, policy, bar))
+        finally:
+            for env in _worker["envs"].values():
+                env.close()
+            _worker.clear()
     bar.close()
     return [task_report(policy, task, variations[task], [results[(task, seed + i)] for i in range(episodes)],
                         commit, out) for task in tasks]

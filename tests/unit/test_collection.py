@@ -3,42 +3,36 @@
 from sugar_envs import collection
 
 
-def fake_close(calls: list) -> None:
-    """What ``SugarTaskEnv.close`` does after ManiSkill's close."""
-    if collection.close_collects():
-        calls.append("close collected")
-    else:
-        collection.skipped_collection()
-
-
 def test_closes_inside_collection_deferred_collect_once_on_leaving_the_outermost(monkeypatch):
     calls = []
-    monkeypatch.setattr(collection.gc, "collect", lambda: calls.append("deferred collection"))
-    fake_close(calls)
-    assert calls == ["close collected"]
+    monkeypatch.setattr(collection.gc, "collect", lambda: calls.append("collected"))
+    collection.collect_after_close()
+    assert calls == ["collected"]
     calls.clear()
     with collection.collection_deferred():
-        fake_close(calls)
+        collection.collect_after_close()
         with collection.collection_deferred():
-            fake_close(calls)
+            collection.collect_after_close()
         assert calls == []
-        fake_close(calls)
-    assert calls == ["deferred collection"]
+        collection.collect_after_close()
+    assert calls == ["collected"]
     calls.clear()
     with collection.collection_deferred():
         pass
     assert calls == []  # nothing was closed inside
-    fake_close(calls)
-    assert calls == ["close collected"]
+    collection.collect_after_close()
+    assert calls == ["collected"]
 
 
 def test_an_error_inside_still_collects_and_leaves_closes_collecting_again(monkeypatch):
     calls = []
-    monkeypatch.setattr(collection.gc, "collect", lambda: calls.append("deferred collection"))
+    monkeypatch.setattr(collection.gc, "collect", lambda: calls.append("collected"))
     try:
         with collection.collection_deferred():
-            fake_close(calls)
+            collection.collect_after_close()
             raise RuntimeError("episode failed")
     except RuntimeError:
         pass
-    assert calls == ["deferred collection"] and collection.close_collects()
+    assert calls == ["collected"]
+    collection.collect_after_close()
+    assert calls == ["collected", "collected"]
