@@ -178,12 +178,12 @@ class _JobQueue:
 
 
 class _Feeder(threading.Thread):
-    """Keeps one episode in flight per spawned worker until the queue is empty; results and the first error are
-    kept for the main thread."""
+    """Keeps ``in_flight`` episodes submitted to the pool until the queue is empty; results and the first error
+    are kept for the main thread."""
 
-    def __init__(self, pool, queue: _JobQueue, workers: int, bar):
+    def __init__(self, pool, queue: _JobQueue, in_flight: int, bar):
         super().__init__(daemon=True)
-        self.pool, self.queue, self.workers, self.bar = pool, queue, workers, bar
+        self.pool, self.queue, self.in_flight, self.bar = pool, queue, in_flight, bar
         self.results: list = []
         self.error: BaseException | None = None
 
@@ -191,7 +191,7 @@ class _Feeder(threading.Thread):
         try:
             flying = set()
             while True:
-                while len(flying) < self.workers and (job := self.queue.take()) is not None:
+                while len(flying) < self.in_flight and (job := self.queue.take()) is not None:
                     flying.add(self.pool.submit(_keyed_episode_job, job))
                 if not flying:
                     return
@@ -244,7 +244,9 @@ def _run_jobs(jobs: list[tuple], workers: int, policy: SugarPolicy, bar):
     with _single_threaded_env(), ProcessPoolExecutor(
             workers - 1, mp_context=context, initializer=_init_worker,
             initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
-        feeder = _Feeder(pool, queue, workers - 1, bar)
+        # two per worker: its next episode already waits in the pool when one ends, so a worker never waits for
+        # this feeder thread, which shares the GIL with this process's own episode (~40 ms an episode otherwise)
+        feeder = _Feeder(pool, queue, 2 * (workers - 1), bar)
         feeder.start()
         try:
             while feeder.error is None and (job := queue.take()) is not None:
