@@ -5,7 +5,9 @@ on, seeds never used in training).
   teacher's embeddings of ``a {category}`` for every catalogue category; top-1 / top-5 for the held-out categories
   and for seen categories in held-out colours, with the chance levels (1 / categories, 5 / categories);
 - **grounding** (``heldout-multi``): one referring expression per scene; IoU of the predicted mask, Acc@0.25,
-  Acc@0.5, and Acc@0.5 per expression type (attribute, superlative, relation);
+  Acc@0.5, and Acc@0.5 per expression type (attribute, superlative, relation); beside them ``pick``, the share
+  whose highest mean logit over an object's points is on the named object: the choice of object apart from the
+  quality of its mask;
 - **places** (``heldout-multi``, only for a model with the place head): one place phrase of each kind per scene
   (``side`` and ``far_side``, whichever kinds the run trained on); the located point's distance from the named one
   (cm) and the share within 5 cm, over all phrases and per kind;
@@ -132,8 +134,9 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
             "unseen_colour_samples": len(totals.values.get("unseen_colour_top1", [])),
         },
         "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
-                      "miou": totals.mean("grounding_iou"),
+                      "miou": totals.mean("grounding_iou"), "pick": totals.mean("grounding_pick"),
                       **{f"acc_50_{kind}": totals.mean(f"grounding_acc_50_{kind}") for kind in EXPRESSION_TYPES},
+                      **{f"pick_{kind}": totals.mean(f"grounding_pick_{kind}") for kind in EXPRESSION_TYPES},
                       **{f"expressions_{kind}": len(totals.values.get(f"grounding_acc_50_{kind}", []))
                          for kind in EXPRESSION_TYPES},
                       "expressions": len(totals.values.get("grounding_iou", []))},

@@ -128,9 +128,12 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
         totals.add("grounding_acc_25", (iou >= 0.25).float())
         hit_50 = (iou >= 0.5).float()
         totals.add("grounding_acc_50", hit_50)
+        picked = picked_object_hits(logits[valid], target, [object_masks[b] for b in valid.nonzero()[:, 0].tolist()])
+        totals.add("grounding_pick", picked)
         if expression_types is not None:
-            for kind, hit in zip(expression_types, hit_50.tolist(), strict=True):
+            for kind, hit, pick in zip(expression_types, hit_50.tolist(), picked.tolist(), strict=True):
                 totals.add(f"grounding_acc_50_{kind}", hit)
+                totals.add(f"grounding_pick_{kind}", pick)
     if model.heads.place and batch.place_valid is not None and bool(batch.place_valid.any()):
         error = (model.locate(encoding, batch.place_tokens, batch.place_padding) - batch.place_target).norm(dim=-1)
         centimetres = (error * batch.radius[:, None] * 100)[batch.place_valid]
@@ -169,6 +172,18 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
             elif float(plane_iou[q]) < 0.5:
                 totals.ap_scores.append(float(scores[q]))
                 totals.ap_hits.append(False)
+
+
+def picked_object_hits(logits: torch.Tensor, targets: torch.Tensor, objects: list[torch.Tensor]) -> torch.Tensor:
+    """(E,) 1.0 where the object whose points have the highest mean logit is the named one (IoU >= 0.5 with the
+    target mask), for E expressions' (E, N) logits and targets and each one's (K, N) object masks: grounding's
+    choice of object, apart from the quality of its mask."""
+    hits = torch.zeros(len(logits))
+    for i, (row, target, masks) in enumerate(zip(logits, targets, objects, strict=True)):
+        if len(masks):
+            mean_logit = (masks.float() @ row.float()) / masks.sum(1).clamp_min(1)
+            hits[i] = float(mask_iou(masks[int(mean_logit.argmax())][None], target[None])[0, 0] >= 0.5)
+    return hits
 
 
 def grasp_precision(model, batch: PretrainBatch, totals: MetricTotals, top: int = 10) -> None:

@@ -19,7 +19,7 @@ from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
 from sugar_policy.pretrain.batch import SamplePrepConfig
 from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained
-from sugar_policy.pretrain.metrics import average_precision, mask_iou
+from sugar_policy.pretrain.metrics import average_precision, mask_iou, picked_object_hits
 from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
 from tests.unit.pretrain_corpus import scene, write_pretrain_corpus, write_sub_corpus
@@ -141,6 +141,8 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
     assert sum(counts.values()) == grounding["expressions"]
     assert sum(n * grounding[f"acc_50_{k}"] for k, n in counts.items() if n) == pytest.approx(
         grounding["acc_50"] * grounding["expressions"])
+    assert 0 <= grounding["pick"] <= 1 and sum(n * grounding[f"pick_{k}"] for k, n in counts.items() if n) == (
+        pytest.approx(grounding["pick"] * grounding["expressions"]))
     assert saved["recognition"]["chance_top1"] == pytest.approx(1 / saved["meta"]["categories"])
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
 
@@ -160,6 +162,16 @@ def test_average_precision_and_iou_by_hand():
     a = torch.tensor([[1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
     b = torch.tensor([[1, 0, 1, 0]], dtype=torch.bool)
     assert mask_iou(a, b).tolist() == [[pytest.approx(1 / 3)], [0.0]]
+
+
+def test_the_picked_object_is_the_one_with_the_highest_mean_logit_by_hand():
+    objects = torch.tensor([[1, 1, 0, 0, 0], [0, 0, 1, 1, 1]], dtype=torch.bool)  # two objects of five points
+    target = torch.tensor([[0, 0, 1, 1, 1]] * 3, dtype=torch.bool)  # each expression names the second
+    logits = torch.tensor([[5.0, -9.0, 1.0, 1.0, 1.0],   # means -2 and 1: the second, a hit
+                           [3.0, 3.0, 4.0, 0.0, -1.0],    # means 3 and 1: the first, a miss (one point is higher)
+                           [-1.0, -1.0, -2.0, -2.0, -2.0]])  # all negative: the first has the higher mean, a miss
+    assert picked_object_hits(logits, target, [objects] * 3).tolist() == [1.0, 0.0, 0.0]
+    assert picked_object_hits(logits[:1], target[:1], [objects[:0]]).tolist() == [0.0]  # no object: a miss
 
 
 def test_torchrun_two_gloo_ranks_pretrain_identically(corpus, tmp_path):
