@@ -278,6 +278,12 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
         mean = diff["mean"]
         lines.append(f"| {arm} − scratch (95% CI) | {mean[0]:+.1f} [{mean[1]:+.1f}, {mean[2]:+.1f}] | "
                      + " | ".join(cells) + " |")
+    capped = sorted({(r["arm"], r["seed"], r["train_steps"]) for r in rows
+                     if r["train_steps"] < r["recipe"]["trainer"]["steps"]})
+    if capped:  # the time cap, not the steps, ended these runs: the board is not the recipe's
+        lines += ["", "**Warning: the time cap ended these runs before the recipe's "
+                  f"{rows[0]['recipe']['trainer']['steps']} steps** (raise `--minutes`): "
+                  + "; ".join(f"{arm} seed {seed} at step {step}" for arm, seed, step in capped) + "."]
     for key, title, digits in (("heldout_position_cm", "Held-out position error (cm)", 2),
                                ("heldout_rotation_deg", "Held-out rotation error (degrees)", 1)):
         if not rows or key not in rows[0]:
@@ -380,6 +386,7 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
                              "episodes": result["episodes"], "ci95": list(wilson_interval(result["successes"],
                                                                                           result["episodes"])),
                              "checkpoint": result["checkpoint"], "commit": result["commit"], "recipe": saved,
+                             "train_steps": report["train_steps"],
                              **keystep_summary(heldout.get(task))})
     rng = np.random.default_rng(0)
     differences = {arm.name: paired_bootstrap(successes, arm.name, "scratch", seeds, tasks, rng) for arm in arms[1:]}

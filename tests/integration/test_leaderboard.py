@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("sapien")
 
-from benchmarks.leaderboard import LeaderboardConfig, paired_bootstrap, run_leaderboard  # noqa: E402
+from benchmarks.leaderboard import LeaderboardConfig, markdown, paired_bootstrap, run_leaderboard  # noqa: E402
 from sugar_policy.model.pretrained import RunLayout  # noqa: E402
 from sugar_policy.pretrain.run import PretrainConfig, pretrain  # noqa: E402
 from sugar_policy.trainer import OptimConfig, TrainerConfig  # noqa: E402
@@ -40,6 +40,11 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
     table = (board / "leaderboard.md").read_text()
     assert "pretrained − scratch" in table and "ReachTarget" in table and "RLBench" in table
     assert "Held-out position error" in table and "Held-out rotation error" in table
+    assert all(row["train_steps"] == 2 for row in results["runs"]) and "time cap" not in table
+    capped = [{**row, "train_steps": 1} if row["arm"] == "pretrained" else row for row in results["runs"]]
+    warning = markdown(capped, config.arms(), (0,), TASKS, results["differences"], config)
+    assert "the time cap ended these runs before the recipe's 2 steps" in warning
+    assert "pretrained seed 0 at step 1" in warning and "scratch seed 0" not in warning
     assert (board / "leaderboard.png").stat().st_size > 1000
     assert json.loads((board / "results.json").read_text())["differences"]["pretrained"]["mean"]
     report = (board / "runs" / "scratch" / "seed_0" / "train_report.json").read_text()
