@@ -245,7 +245,7 @@ def _run_jobs(jobs: list[tuple], workers: int, policy: SugarPolicy, bar):
             workers - 1, mp_context=context, initializer=_init_worker,
             initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
         # two per worker: its next episode already waits in the pool when one ends, so a worker never waits for
-        # this feeder thread, which shares the GIL with this process's own episode (~40 ms an episode otherwise)
+        # this feeder thread, which shares the GIL with this process's own episode (30-40 ms an episode otherwise)
         feeder = _Feeder(pool, queue, 2 * (workers - 1), bar)
         feeder.start()
         try:
