@@ -8,7 +8,7 @@ needs, batched over B (shapes are written (B, N, C)) and differentiable where it
 - instance segmentation: ``instance_targets`` (drop instances under 32 points, keep the plane or not),
   ``match_instances`` (Hungarian matching, DETR/Mask2Former style) and ``instance_losses`` (mask BCE + Dice,
   objectness, feature SmoothL1 on the matched pairs), on ``dice_loss`` / ``mask_bce``;
-- referring-expression grounding: ``grounding_loss``;
+- referring-expression grounding: ``grounding_loss`` and, not in SUGAR, ``object_choice_loss``;
 - grasp pose synthesis: ``rotation_from_6d`` and ``grasp_loss`` (half-turn symmetric pose error by default);
 - cross-modal learning: ``cml_loss``;
 - and ``interpolate_features`` (3-NN inverse-distance upsampling of group tokens to every point).
@@ -47,6 +47,7 @@ __all__ = [
     "grasp_loss",
     "grasp_symmetric_pose",
     "grounding_loss",
+    "object_choice_loss",
     "instance_losses",
     "instance_targets",
     "interpolate_features",
@@ -336,6 +337,29 @@ def grounding_loss(logits: torch.Tensor, target: torch.Tensor,
     {0, 1} targets. ``bce``: the points' mean BCE per sample; ``dice``: the soft Dice loss per sample; both
     averaged over the samples where ``valid`` (B,) bool is True (all when None)."""
     return {"bce": mask_bce(logits, target, valid), "dice": dice_loss(logits, target, valid)}
+
+
+def object_choice_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
+                       objects: list[torch.Tensor]) -> torch.Tensor:
+    """Grounding's choice of object (not in SUGAR): cross-entropy of the referred object among the scene's, each
+    scored by the mean of its points' logits, for (B, E, N) point logits, (B, E, N) bool targets, (B, E) valid
+    slots and per cloud (K_b, N) bool object masks. The mask losses score every point alike, so a wrong object
+    costs no more than a ragged edge; this scores the choice itself, as ``picked_object_hits`` measures it.
+    Averaged over the expressions whose target is exactly one of the masks (a target under the instance size
+    limit has no mask and is skipped); a graph-keeping zero when none is."""
+    total, count = _graph_zero(logits), 0
+    for b, masks in enumerate(objects):
+        if not len(masks) or not bool(valid[b].any()):
+            continue
+        member = masks.to(logits.dtype)
+        scores = (logits[b] @ member.T) / member.sum(1).clamp_min(1)  # (E, K) mean logit of each object
+        best, label = (target[b].to(logits.dtype) @ member.T).max(1)  # the object holding most of the target
+        size = target[b].sum(1).to(logits.dtype)
+        exact = valid[b] & (size > 0) & (best == size) & (best == member.sum(1)[label])
+        if bool(exact.any()):
+            total = total + F.cross_entropy(scores[exact], label[exact], reduction="sum")
+            count += int(exact.sum())
+    return total / max(count, 1)
 
 
 def place_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ from sugar_policy.pretrain.losses import (
     grounding_loss,
     instance_losses,
     match_instances,
+    object_choice_loss,
     place_loss,
 )
 from sugar_policy.strict import reject_unknown_keys
@@ -40,7 +41,10 @@ class PretrainLossConfig:
     ins: float = 1.0
     """Weight of instance segmentation (mask BCE + Dice + objectness + feature)."""
     reg: float = 1.0
-    """Weight of referring-expression grounding (BCE + Dice)."""
+    """Weight of referring-expression grounding (BCE + Dice, plus ``reg_choice`` times the choice loss)."""
+    reg_choice: float = 0.0
+    """Weight, inside grounding's loss, of the cross-entropy of the referred object among the scene's objects, each
+    scored by its points' mean logit (not in SUGAR; 0: off)."""
     gps: float = 1.0
     """Weight of grasp pose synthesis (BCE + pose)."""
     pla: float = 1.0
@@ -52,7 +56,7 @@ class PretrainLossConfig:
     def __post_init__(self) -> None:
         if not 0 < self.mask_ratio < 1:
             raise ValueError(f"mask_ratio must be in (0, 1), got {self.mask_ratio}")
-        for name in ("colour_weight", *TASK_NAMES):
+        for name in ("colour_weight", "reg_choice", *TASK_NAMES):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
@@ -70,8 +74,8 @@ class PretrainObjective:
     """``objective(model, batch) -> (total, scalars)`` for the shared Trainer."""
 
     metric_names = ("total", "mpm", "mpm_xyz", "mpm_colour", "cml", "cml_text", "cml_image", "ins", "ins_mask_bce",
-                    "ins_mask_dice", "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "gps", "gps_bce",
-                    "gps_pose", "pla")
+                    "ins_mask_dice", "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "reg_choice",
+                    "gps", "gps_bce", "gps_pose", "pla")
 
     def __init__(self, config: PretrainLossConfig):
         self.config = config
@@ -109,6 +113,11 @@ class PretrainObjective:
             parts = grounding_loss(out["reg"], batch.expression_target, batch.expression_valid)
             losses["reg"] = parts["bce"] + parts["dice"]
             scalars.update(reg_bce=float(parts["bce"].detach()), reg_dice=float(parts["dice"].detach()))
+            if c.reg_choice > 0:
+                choice = object_choice_loss(out["reg"], batch.expression_target, batch.expression_valid,
+                                            batch.instance_masks)
+                losses["reg"] = losses["reg"] + c.reg_choice * choice
+                scalars["reg_choice"] = float(choice.detach())
         if "pla" in out:
             losses["pla"] = place_loss(out["pla"], batch.place_target, batch.place_valid)
         if "gps" in out:

@@ -82,6 +82,9 @@ class PretrainConfig:
     """Kinds of place phrase: ``side`` (``the place left of the red cup``; needs ``--prep.no-rotate``: the phrases
     name sides in the robot's frame, which a rotated cloud no longer has) and ``far_side`` (``the place on the far
     side of the red cup from the duck``, in any frame)."""
+    init: str | None = None
+    """Start from the weights of this pre-training run, checkpoint or shipped name instead of random ones (to go on
+    pre-training with another recipe or corpus); its model and heads must be this run's. None: random."""
     image_teacher: str | None = None
     """CLIP directory (transformers format) whose features ``sugar-bc image-teacher`` stored in ``single`` and
     ``multi``: cross-modal learning then also regresses them from the [img] token. None: the text teacher only."""
@@ -182,6 +185,18 @@ def load_pretrained_model(path: str | Path, device: str = "cpu") -> SugarPretrai
     return model.to(device).eval()
 
 
+def initial_weights(source: str, model_config: ModelConfig, heads: PretrainHeadsConfig) -> dict[str, torch.Tensor]:
+    """The state dict of the pre-training model at ``source``, checked to fit a run of ``model_config`` and
+    ``heads`` (before the run directory is written)."""
+    model = load_pretrained_model(source)
+    for name, theirs, ours in (("model", model.config.to_dict(), model_config.to_dict()),
+                               ("heads", model.heads.to_dict(), heads.to_dict())):
+        if theirs != ours:
+            differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+            raise ValueError(f"--init {source}: its {name} differ from this run's in {differ}")
+    return model.state_dict()
+
+
 class PretrainData(PretrainDataset):
     """The training dataset with its curriculum as the Trainer's batch sampler."""
 
@@ -245,6 +260,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
                            places_per_scene=config.places_per_scene, place_kinds=config.place_kinds)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
+    start = initial_weights(config.init, model_config, config.heads) if config.init else None
     if rank == 0:
         if not resume and layout.root.exists():
             layout.clear_unfinished()
@@ -256,7 +272,10 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     trainer = Trainer(config.trainer, layout, rank, world)
 
     def build() -> tuple[PretrainData, SugarPretrainModel]:
-        return dataset, SugarPretrainModel(model_config, config.heads)
+        model = SugarPretrainModel(model_config, config.heads)
+        if start is not None:
+            model.load_state_dict(start)
+        return dataset, model
 
     def save(model: SugarPretrainModel, directory: Path, step: int) -> None:
         save_pretrained_model(model, directory, step, config.text)

@@ -22,6 +22,7 @@ from sugar_policy.pretrain.losses import (
     mask_bce,
     masked_group_indices,
     match_instances,
+    object_choice_loss,
     pad_instances,
     pairwise_costs,
     place_loss,
@@ -157,6 +158,28 @@ def test_grounding_loss_is_per_sample_bce_and_dice():
     assert out["dice"].item() == pytest.approx(dice_loss(logits[:, None], target[:, None]).item(), rel=1e-6)
     only_first = grounding_loss(logits, target, torch.tensor([True, False]))
     assert only_first["dice"].item() == pytest.approx(dice_loss(logits[:1], target[:1]).item(), rel=1e-6)
+
+
+def test_object_choice_loss_is_the_cross_entropy_of_the_named_object_by_mean_logit():
+    objects = torch.tensor([[1, 1, 0, 0], [0, 0, 1, 1]], dtype=torch.bool)  # two objects of two points each
+    logits = torch.tensor([[[1.0, 3.0, 0.0, 2.0],    # names object 1: mean logits 2 and 1
+                            [0.0, 0.0, 4.0, 4.0],    # names object 0, a part of it only: skipped
+                            [9.0, 9.0, 9.0, 9.0]],   # an empty slot: skipped
+                           [[0.0, 0.0, 5.0, 1.0],    # names object 1: mean logits 0 and 3
+                            [0.0, 0.0, 0.0, 0.0],
+                            [0.0, 0.0, 0.0, 0.0]]], requires_grad=True)
+    target = torch.zeros(2, 3, 4, dtype=torch.bool)
+    target[0, 0, 2:] = True
+    target[0, 1, 0] = True
+    target[1, 0, 2:] = True
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    loss = object_choice_loss(logits, target, valid, [objects, objects])
+    expected = (math.log(1 + math.exp(1.0)) + math.log(1 + math.exp(-3.0))) / 2
+    assert loss.item() == pytest.approx(expected, rel=1e-6)
+    loss.backward()
+    assert logits.grad[0, 0].abs().sum() > 0 and logits.grad[0, 1:].abs().sum() == 0
+    none = object_choice_loss(logits, target, torch.zeros(2, 3, dtype=torch.bool), [objects, objects[:0]])
+    assert none.item() == 0 and none.requires_grad
 
 
 # -- instance targets and matching ----------------------------------------------------------------------------

@@ -218,3 +218,22 @@ def test_a_run_that_grounds_places(corpus, tmp_path):
     policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(), ("SugarReachTarget-v0",))
     report = load_matching_parameters(policy, out)
     assert "place_offset.0.weight" in report["not_in_model"] and "text_proj.weight" in report["loaded"]
+
+
+def test_a_run_from_another_runs_weights_with_the_choice_loss(corpus, run, tmp_path):
+    out = tmp_path / "continued"
+    config = replace(config_for(corpus, out, steps=1), init=str(run), stage1_share=0.0, mix=(0, 1, 0),
+                     loss=replace(PretrainConfig(data="", out="").loss, reg_choice=1.0))
+    pretrain(config)
+    source = load_file(str(RunLayout(run).latest() / "model.safetensors"))
+    continued = load_file(str(RunLayout(out).latest() / "model.safetensors"))
+    # one AdamW step of lr 1e-3 moves each weight by about 1e-3 at most: it started from the source's weights
+    weights = {name for name, _ in load_pretrained_model(run).named_parameters()} & source.keys()  # no BN stats
+    assert max(float((continued[k] - source[k]).abs().max()) for k in weights) < 2e-3
+    with open(RunLayout(out).metrics) as handle:
+        row = next(csv.DictReader(handle))
+    assert float(row["reg_choice"]) > 0 and float(row["reg"]) > float(row["reg_bce"]) + float(row["reg_dice"])
+    with pytest.raises(ValueError, match=r"heads differ .*place"):
+        pretrain(replace(config_for(corpus, tmp_path / "other"), init=str(run), places_per_scene=1,
+                         place_kinds=("far_side",)))
+    assert not (tmp_path / "other").exists()
