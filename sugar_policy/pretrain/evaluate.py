@@ -120,12 +120,14 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                 if chosen:
                     recognition(model, subset(batch, chosen).to(device), prompt_features, labels[chosen], totals,
                                 prefix=group)
-        for _, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
-                                    total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
-                                    desc="grounding + instances", unit="batch"):
-            types = [expression_type(text) for item in items for text in item["expressions"]]
+        start = dataset.offsets["multi"][0]
+        for chunk, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
+                                        total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
+                                        desc="grounding + instances", unit="batch"):
+            labels = [(expression_type(text), target_group(multi.meta[k - start], text, unseen))
+                      for k, item in zip(chunk, items, strict=True) for text in item["expressions"]]
             kinds = [kind for item in items for kind in item.get("place_kinds", [])]
-            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, types, kinds)
+            scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, labels, kinds)
     report = {
         "recognition": {
             **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},
@@ -135,10 +137,10 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         },
         "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
                       "miou": totals.mean("grounding_iou"), "pick": totals.mean("grounding_pick"),
-                      **{f"acc_50_{kind}": totals.mean(f"grounding_acc_50_{kind}") for kind in EXPRESSION_TYPES},
-                      **{f"pick_{kind}": totals.mean(f"grounding_pick_{kind}") for kind in EXPRESSION_TYPES},
-                      **{f"expressions_{kind}": len(totals.values.get(f"grounding_acc_50_{kind}", []))
-                         for kind in EXPRESSION_TYPES},
+                      **{f"acc_50_{label}": totals.mean(f"grounding_acc_50_{label}") for label in GROUNDING_LABELS},
+                      **{f"pick_{label}": totals.mean(f"grounding_pick_{label}") for label in GROUNDING_LABELS},
+                      **{f"expressions_{label}": len(totals.values.get(f"grounding_acc_50_{label}", []))
+                         for label in GROUNDING_LABELS},
                       "expressions": len(totals.values.get("grounding_iou", []))},
         "instances": {"miou": totals.mean("instances_iou"),
                       "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),
@@ -150,6 +152,18 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     }
     write_json_atomic(Path(config.out), report)
     return report
+
+
+TARGET_GROUPS = ("unseen_category", "unseen_colour")
+"""Held-out grounding targets: of a category training never saw, or of a seen category in a held-out colour."""
+GROUNDING_LABELS = (*EXPRESSION_TYPES, *TARGET_GROUPS)
+
+
+def target_group(meta: dict, text: str, unseen: set[str]) -> str:
+    """The group of the object that expression ``text`` of a held-out scene (its ``meta``) names."""
+    target = dict(meta["expressions"])[text]
+    category = next(o["category"] for o in meta["objects"] if o["instance_id"] == target)
+    return TARGET_GROUPS[0] if category in unseen else TARGET_GROUPS[1]
 
 
 def place_report(totals: MetricTotals, kinds: tuple[str, ...]) -> dict:

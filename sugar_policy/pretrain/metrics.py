@@ -109,12 +109,12 @@ def masked_points(model, batch: PretrainBatch, totals: MetricTotals, prefix: str
 
 
 def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], plane_masks: list[torch.Tensor | None],
-                totals: MetricTotals, expression_types: list[str] | None = None,
+                totals: MetricTotals, expression_labels: list[tuple[str, ...]] | None = None,
                 place_kinds: list[str] | None = None) -> None:
     """Instances and grounding on a multi-object batch; ``object_masks[b]`` (K, N) the objects' masks,
-    ``plane_masks[b]`` (N,) the kept table's points or None; ``expression_types``, the type of each expression
-    in slot order (cloud, then slot), adds Acc@0.5 per type; ``place_kinds``, the kind of each place phrase in
-    the same order, adds the place metrics per kind."""
+    ``plane_masks[b]`` (N,) the kept table's points or None; ``expression_labels``, labels of each expression in
+    slot order (cloud, then slot; such as its type), adds Acc@0.5 and pick per label; ``place_kinds``, the kind of
+    each place phrase in the same order, adds the place metrics per kind."""
     encoding = model.encode(batch.points, batch.centre_idx, batch.group_idx)
     features = model.point_features(batch.points, encoding)
     logits = model.ground(encoding, features, batch.expression_tokens, batch.expression_padding)
@@ -130,10 +130,11 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
         totals.add("grounding_acc_50", hit_50)
         picked = picked_object_hits(logits[valid], target, [object_masks[b] for b in valid.nonzero()[:, 0].tolist()])
         totals.add("grounding_pick", picked)
-        if expression_types is not None:
-            for kind, hit, pick in zip(expression_types, hit_50.tolist(), picked.tolist(), strict=True):
-                totals.add(f"grounding_acc_50_{kind}", hit)
-                totals.add(f"grounding_pick_{kind}", pick)
+        if expression_labels is not None:
+            for labels, hit, pick in zip(expression_labels, hit_50.tolist(), picked.tolist(), strict=True):
+                for label in labels:
+                    totals.add(f"grounding_acc_50_{label}", hit)
+                    totals.add(f"grounding_pick_{label}", pick)
     if model.heads.place and batch.place_valid is not None and bool(batch.place_valid.any()):
         error = (model.locate(encoding, batch.place_tokens, batch.place_padding) - batch.place_target).norm(dim=-1)
         centimetres = (error * batch.radius[:, None] * 100)[batch.place_valid]

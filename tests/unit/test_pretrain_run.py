@@ -18,7 +18,7 @@ from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
 from sugar_policy.pretrain.batch import SamplePrepConfig
-from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained
+from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained, target_group
 from sugar_policy.pretrain.metrics import average_precision, mask_iou, picked_object_hits
 from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
@@ -143,8 +143,19 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
         grounding["acc_50"] * grounding["expressions"])
     assert 0 <= grounding["pick"] <= 1 and sum(n * grounding[f"pick_{k}"] for k, n in counts.items() if n) == (
         pytest.approx(grounding["pick"] * grounding["expressions"]))
+    groups = {g: grounding[f"expressions_{g}"] for g in ("unseen_category", "unseen_colour")}
+    assert sum(groups.values()) == grounding["expressions"]
+    assert sum(n * grounding[f"acc_50_{g}"] for g, n in groups.items() if n) == pytest.approx(
+        grounding["acc_50"] * grounding["expressions"])
     assert saved["recognition"]["chance_top1"] == pytest.approx(1 / saved["meta"]["categories"])
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
+
+
+def test_a_grounding_target_is_grouped_by_whether_training_saw_its_category():
+    meta = {"objects": [{"instance_id": 1, "category": "capsule"}, {"instance_id": 2, "category": "cube"}],
+            "expressions": [["the blue capsule", 1], ["the cube left of the capsule", 2]]}
+    assert target_group(meta, "the blue capsule", {"capsule"}) == "unseen_category"
+    assert target_group(meta, "the cube left of the capsule", {"capsule"}) == "unseen_colour"
 
 
 def test_cli_refuses_bad_options(corpus, tmp_path, capsys):
