@@ -54,6 +54,22 @@ from sugar_policy.pretrain.metrics import (
 )
 from sugar_policy.pretrain.text_bank import TextBank
 
+SPLIT_GROUPS = {"heldout": ("unseen_category", "unseen_colour"), "val": ("seen",)}
+"""The object groups each split reports recognition and grounding for: held-out objects are of a category training
+never saw, or of a seen category in a held-out colour; validation objects are training's."""
+
+
+def object_group(category: str, unseen: set[str], split: str) -> str:
+    if split == "val":
+        return "seen"
+    return "unseen_category" if category in unseen else "unseen_colour"
+
+
+def target_group(meta: dict, text: str, unseen: set[str], split: str = "heldout") -> str:
+    """The group of the object that expression ``text`` of a scene (its ``meta``) names."""
+    target = dict(meta["expressions"])[text]
+    return object_group(next(o["category"] for o in meta["objects"] if o["instance_id"] == target), unseen, split)
+
 
 @dataclass(frozen=True)
 class PretrainEvalConfig:
@@ -65,6 +81,9 @@ class PretrainEvalConfig:
     """Corpus folder with ``heldout-single`` and ``heldout-multi`` (``scripts/make_corpus.sh``)."""
     out: str
     """JSON file to write."""
+    split: str = "heldout"
+    """Corpora scored: ``heldout`` (objects and colours training never drew; the targets are set on it) or ``val``
+    (``val-single`` / ``val-multi``: new scenes of training's objects, to see what the unseen objects cost)."""
     samples: int = 500
     """Samples of each held-out corpus scored (at most as many as there are)."""
     grasp_objects: int = 50
@@ -81,6 +100,8 @@ class PretrainEvalConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "grasp_objects" else 1):
                 raise ValueError(f"{name} must be an int >= {0 if name == 'grasp_objects' else 1}, got {value!r}")
+        if self.split not in SPLIT_GROUPS:
+            raise ValueError(f"split must be one of {sorted(SPLIT_GROUPS)}, got {self.split!r}")
         if not self.out.endswith(".json"):
             raise ValueError(f"out must be a .json file, got {self.out!r}")
 
@@ -92,8 +113,9 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
 
     device = resolve_device(config.device)
     model = load_pretrained_model(config.checkpoint, str(device))
-    single = CorpusArrays(sub_corpus(config.data, "heldout-single"))
-    multi = CorpusArrays(sub_corpus(config.data, "heldout-multi"))
+    single = CorpusArrays(sub_corpus(config.data, f"{config.split}-single"))
+    multi = CorpusArrays(sub_corpus(config.data, f"{config.split}-multi"))
+    groups = SPLIT_GROUPS[config.split]
     categories = catalogue_categories(single.root)
     prompts = [prompt_of(c) for c in categories]
     places = model.heads.place
@@ -114,9 +136,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
                                  desc="recognition", unit="batch"):
             cats = [single.meta[k]["objects"][0]["category"] for k in chunk]
             labels = torch.tensor([categories.index(c) for c in cats], device=device)
-            for group, keep in (("unseen_category", [c in unseen for c in cats]),
-                                ("unseen_colour", [c not in unseen for c in cats])):
-                chosen = [i for i, k in enumerate(keep) if k]
+            for group in groups:
+                chosen = [i for i, c in enumerate(cats) if object_group(c, unseen, config.split) == group]
                 if chosen:
                     recognition(model, subset(batch, chosen).to(device), prompt_features, labels[chosen], totals,
                                 prefix=group)
@@ -124,23 +145,23 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         for chunk, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
                                         total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
                                         desc="grounding + instances", unit="batch"):
-            labels = [(expression_type(text), target_group(multi.meta[k - start], text, unseen))
+            labels = [(expression_type(text), target_group(multi.meta[k - start], text, unseen, config.split))
                       for k, item in zip(chunk, items, strict=True) for text in item["expressions"]]
             kinds = [kind for item in items for kind in item.get("place_kinds", [])]
             scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, labels, kinds)
+    label_names = (*EXPRESSION_TYPES, *groups)
     report = {
         "recognition": {
-            **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in ("unseen_category", "unseen_colour") for k in (1, 5)},
+            **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in groups for k in (1, 5)},
             "chance_top1": 1 / len(categories), "chance_top5": min(1.0, 5 / len(categories)),
-            "unseen_category_samples": len(totals.values.get("unseen_category_top1", [])),
-            "unseen_colour_samples": len(totals.values.get("unseen_colour_top1", [])),
+            **{f"{g}_samples": len(totals.values.get(f"{g}_top1", [])) for g in groups},
         },
         "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
                       "miou": totals.mean("grounding_iou"), "pick": totals.mean("grounding_pick"),
-                      **{f"acc_50_{label}": totals.mean(f"grounding_acc_50_{label}") for label in GROUNDING_LABELS},
-                      **{f"pick_{label}": totals.mean(f"grounding_pick_{label}") for label in GROUNDING_LABELS},
+                      **{f"acc_50_{label}": totals.mean(f"grounding_acc_50_{label}") for label in label_names},
+                      **{f"pick_{label}": totals.mean(f"grounding_pick_{label}") for label in label_names},
                       **{f"expressions_{label}": len(totals.values.get(f"grounding_acc_50_{label}", []))
-                         for label in GROUNDING_LABELS},
+                         for label in label_names},
                       "expressions": len(totals.values.get("grounding_iou", []))},
         "instances": {"miou": totals.mean("instances_iou"),
                       "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),
@@ -148,22 +169,11 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         "grasps": grasp_lift_rates(model, single, grouping, config, device) if config.grasp_objects else {},
         **({"places": place_report(totals, place_kinds)} if places else {}),
         "meta": {"checkpoint": str(model.source), "step": model.step, "data": str(config.data),
-                 "categories": len(categories), "heldout_categories": sorted(unseen), "commit": git_commit()},
+                 "split": config.split, "categories": len(categories), "heldout_categories": sorted(unseen),
+                 "commit": git_commit()},
     }
     write_json_atomic(Path(config.out), report)
     return report
-
-
-TARGET_GROUPS = ("unseen_category", "unseen_colour")
-"""Held-out grounding targets: of a category training never saw, or of a seen category in a held-out colour."""
-GROUNDING_LABELS = (*EXPRESSION_TYPES, *TARGET_GROUPS)
-
-
-def target_group(meta: dict, text: str, unseen: set[str]) -> str:
-    """The group of the object that expression ``text`` of a held-out scene (its ``meta``) names."""
-    target = dict(meta["expressions"])[text]
-    category = next(o["category"] for o in meta["objects"] if o["instance_id"] == target)
-    return TARGET_GROUPS[0] if category in unseen else TARGET_GROUPS[1]
 
 
 def place_report(totals: MetricTotals, kinds: tuple[str, ...]) -> dict:

@@ -151,11 +151,23 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
 
 
+def test_pretrain_eval_on_the_validation_split_reports_seen_objects(run, corpus, tmp_path):
+    report = evaluate_pretrained(PretrainEvalConfig(checkpoint=str(run), data=str(corpus), split="val",
+                                                    out=str(tmp_path / "val.json"), samples=2, grasp_objects=0,
+                                                    device="cpu"))
+    assert report["meta"]["split"] == "val" and report["recognition"]["seen_samples"] == 2
+    assert "unseen_colour_top1" not in report["recognition"]
+    assert report["grounding"]["expressions_seen"] == report["grounding"]["expressions"] > 0
+    with pytest.raises(ValueError, match="split"):
+        PretrainEvalConfig(checkpoint=str(run), data=str(corpus), split="train", out=str(tmp_path / "x.json"))
+
+
 def test_a_grounding_target_is_grouped_by_whether_training_saw_its_category():
     meta = {"objects": [{"instance_id": 1, "category": "capsule"}, {"instance_id": 2, "category": "cube"}],
             "expressions": [["the blue capsule", 1], ["the cube left of the capsule", 2]]}
     assert target_group(meta, "the blue capsule", {"capsule"}) == "unseen_category"
     assert target_group(meta, "the cube left of the capsule", {"capsule"}) == "unseen_colour"
+    assert target_group(meta, "the blue capsule", {"capsule"}, "val") == "seen"
 
 
 def test_cli_refuses_bad_options(corpus, tmp_path, capsys):
