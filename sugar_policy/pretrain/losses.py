@@ -48,6 +48,7 @@ __all__ = [
     "grasp_symmetric_pose",
     "grounding_loss",
     "object_choice_loss",
+    "object_scores",
     "instance_losses",
     "instance_targets",
     "interpolate_features",
@@ -339,6 +340,13 @@ def grounding_loss(logits: torch.Tensor, target: torch.Tensor,
     return {"bce": mask_bce(logits, target, valid), "dice": dice_loss(logits, target, valid)}
 
 
+def object_scores(logits: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """(..., K) mean of the (..., N) point logits over each of K (K, N) bool object masks: how grounding scores an
+    object, for the choice loss and for ``pick``."""
+    member = masks.to(logits.dtype)
+    return (logits @ member.T) / member.sum(1).clamp_min(1)
+
+
 def object_choice_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
                        objects: list[torch.Tensor]) -> torch.Tensor:
     """Grounding's choice of object (not in SUGAR): cross-entropy of the referred object among the scene's, each
@@ -351,8 +359,8 @@ def object_choice_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.
     for b, masks in enumerate(objects):
         if not len(masks) or not bool(valid[b].any()):
             continue
+        scores = object_scores(logits[b], masks)  # (E, K)
         member = masks.to(logits.dtype)
-        scores = (logits[b] @ member.T) / member.sum(1).clamp_min(1)  # (E, K) mean logit of each object
         best, label = (target[b].to(logits.dtype) @ member.T).max(1)  # the object holding most of the target
         size = target[b].sum(1).to(logits.dtype)
         exact = valid[b] & (size > 0) & (best == size) & (best == member.sum(1)[label])

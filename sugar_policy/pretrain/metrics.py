@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
 from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainBatch, PretrainDataset
-from sugar_policy.pretrain.losses import chamfer_with_colour
+from sugar_policy.pretrain.losses import chamfer_with_colour, object_scores
 from sugar_policy.pretrain.text_bank import TextBank
 
 VALIDATION_SEED = 12345
@@ -182,8 +182,8 @@ def picked_object_hits(logits: torch.Tensor, targets: torch.Tensor, objects: lis
     hits = torch.zeros(len(logits))
     for i, (row, target, masks) in enumerate(zip(logits, targets, objects, strict=True)):
         if len(masks):
-            mean_logit = (masks.float() @ row.float()) / masks.sum(1).clamp_min(1)
-            hits[i] = float(mask_iou(masks[int(mean_logit.argmax())][None], target[None])[0, 0] >= 0.5)
+            chosen = int(object_scores(row.float(), masks).argmax())
+            hits[i] = float(mask_iou(masks[chosen][None], target[None])[0, 0] >= 0.5)
     return hits
 
 

@@ -260,7 +260,8 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
                            places_per_scene=config.places_per_scene, place_kinds=config.place_kinds)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
-    start = initial_weights(config.init, model_config, config.heads) if config.init else None
+    # a resumed run starts from its own checkpoint (its config, init included, was checked to be the saved one)
+    start = initial_weights(config.init, model_config, config.heads) if config.init and not resume else None
     if rank == 0:
         if not resume and layout.root.exists():
             layout.clear_unfinished()

@@ -20,6 +20,7 @@ from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
 from sugar_policy.pretrain.batch import SamplePrepConfig
 from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained, target_group
 from sugar_policy.pretrain.metrics import average_precision, mask_iou, picked_object_hits
+from sugar_policy.pretrain.objective import PretrainLossConfig
 from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
 from tests.unit.pretrain_corpus import scene, write_pretrain_corpus, write_sub_corpus
@@ -246,7 +247,7 @@ def test_a_run_that_grounds_places(corpus, tmp_path):
 def test_a_run_from_another_runs_weights_with_the_choice_loss(corpus, run, tmp_path):
     out = tmp_path / "continued"
     config = replace(config_for(corpus, out, steps=1), init=str(run), stage1_share=0.0, mix=(0, 1, 0),
-                     loss=replace(PretrainConfig(data="", out="").loss, reg_choice=1.0))
+                     loss=PretrainLossConfig(reg_choice=1.0))
     pretrain(config)
     source = load_file(str(RunLayout(run).latest() / "model.safetensors"))
     continued = load_file(str(RunLayout(out).latest() / "model.safetensors"))
