@@ -2,8 +2,10 @@
 
 Each keystep of each held-out demo is fed to the policy with the expert's observation and gripper state; the
 predicted keystep is compared with the expert's. Per task and keystep index: median position error, the share
-within 1 and 2 cm, median orientation error (degrees, sign-invariant) and gripper-openness accuracy. This tells
-which keystep of a chained task limits it, without running episodes; it does not replace ``sugar-bc eval``.
+within 1 and 2 cm, median orientation error (degrees, sign-invariant), gripper-openness accuracy, and the mean
+share of the action heatmap on the group centres within ``NEAR_TARGET_M`` of the expert's position (whether the
+position comes from the heatmap on the target or from the offset head). This tells which keystep of a chained
+task limits it, without running episodes; it does not replace ``sugar-bc eval``.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ from torch.utils.data import DataLoader
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.model.batch import PolicyBatch
-from sugar_policy.model.policy import SugarPolicy
+from sugar_policy.model.policy import PolicyOutput, SugarPolicy
+
+NEAR_TARGET_M = 0.03
+"""Radius (m) around the expert's position within which ``heatmap_near_target`` counts the heatmap's mass."""
 
 
 @dataclass(frozen=True)
@@ -37,13 +42,20 @@ class HeldoutConfig:
     """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
 
 
+def heatmap_near_target(output: PolicyOutput, target_position: torch.Tensor,
+                        radius: float = NEAR_TARGET_M) -> torch.Tensor:
+    """(B,) the heatmap's mass on the group centres within ``radius`` (m) of the target positions (B, 3)."""
+    near = torch.linalg.norm(output.centres - target_position[:, None], dim=-1) < radius  # B G
+    return (output.heatmap * near).sum(1)
+
+
 def keystep_errors(policy: SugarPolicy, data: str | Path, task_id: str, batch_size: int = 16) -> dict:
     """Per-keystep error summary of ``policy`` on every demo of ``task_id`` in ``data``."""
     config = policy.config
     dataset = KeystepDataset(data, [task_id], num_points=config.num_points, train=False,
                              env_options=policy.env_options, grouping=(config.num_groups, config.group_size))
     device = next(policy.parameters()).device
-    errors: dict[int, list[tuple[float, float, bool]]] = {}
+    errors: dict[int, list[tuple[float, float, bool, float]]] = {}
     for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=PolicyBatch.collate):
         with torch.no_grad():
             out = policy(batch.to(device))
@@ -52,24 +64,28 @@ def keystep_errors(policy: SugarPolicy, data: str | Path, task_id: str, batch_si
         goal = target[:, 3:7] / np.linalg.norm(target[:, 3:7], axis=1, keepdims=True)
         angle = np.degrees(2 * np.arccos(np.clip(np.abs((action[:, 3:7] * goal).sum(1)), 0, 1)))
         opened = (action[:, 7] >= 0.5) == (target[:, 7] >= 0.5)
-        for step, p, a, o in zip(batch.step.tolist(), position, angle, opened, strict=True):
-            errors.setdefault(step, []).append((float(p), float(a), bool(o)))
+        near = heatmap_near_target(out, batch.target[:, :3].to(device)).cpu().numpy()
+        for step, p, a, o, h in zip(batch.step.tolist(), position, angle, opened, near, strict=True):
+            errors.setdefault(step, []).append((float(p), float(a), bool(o), float(h)))
     rows = []
     for step in sorted(errors):
-        p, a, o = (np.array(column) for column in zip(*errors[step], strict=True))
+        p, a, o, h = (np.array(column) for column in zip(*errors[step], strict=True))
         rows.append({"keystep": step, "samples": len(p), "position_median_cm": 100 * float(np.median(p)),
                      "within_1cm": float(np.mean(p < 0.01)), "within_2cm": float(np.mean(p < 0.02)),
-                     "rotation_median_deg": float(np.median(a)), "openness_accuracy": float(np.mean(o))})
+                     "rotation_median_deg": float(np.median(a)), "openness_accuracy": float(np.mean(o)),
+                     "heatmap_near_target": float(np.mean(h))})
     return {"task": task_id, "data": str(data), "demos": len(dataset.episodes), "checkpoint": str(policy.source),
             "step": policy.step, "keysteps": rows}
 
 
 def format_errors(report: dict) -> str:
     lines = [f"{report['task']}: {report['demos']} held-out demos, checkpoint step {report['step']}",
-             f"{'keystep':>7} {'samples':>7} {'pos cm':>7} {'<1 cm':>6} {'<2 cm':>6} {'rot deg':>7} {'open ok':>7}"]
+             f"{'keystep':>7} {'samples':>7} {'pos cm':>7} {'<1 cm':>6} {'<2 cm':>6} {'rot deg':>7} {'open ok':>7} "
+             f"{'heat<3cm':>8}"]
     for r in report["keysteps"]:
         lines.append(f"{r['keystep']:>7} {r['samples']:>7} {r['position_median_cm']:>7.2f} {r['within_1cm']:>6.2f} "
-                     f"{r['within_2cm']:>6.2f} {r['rotation_median_deg']:>7.1f} {r['openness_accuracy']:>7.2f}")
+                     f"{r['within_2cm']:>6.2f} {r['rotation_median_deg']:>7.1f} {r['openness_accuracy']:>7.2f} "
+                     f"{r['heatmap_near_target']:>8.2f}")
     return "\n".join(lines)
 
 

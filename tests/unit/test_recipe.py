@@ -133,6 +133,19 @@ def test_heatmap_loss_is_lowest_when_the_heatmap_sits_at_the_target():
     assert torch.isclose(weighted.total - policy_loss(off, target).total, 0.5 * weighted.heatmap)
 
 
+def test_heatmap_near_target_sums_the_mass_within_the_radius():
+    from sugar_policy.bc.heldout import heatmap_near_target
+
+    centres = torch.tensor([[[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.5, 0.0, 0.0]],
+                            [[0.0, 0.0, 0.0], [0.0, 0.04, 0.0], [0.0, 0.0, 0.029]]])
+    heatmap = torch.tensor([[0.5, 0.3, 0.2], [0.1, 0.6, 0.3]])
+    output = PolicyOutput(position=torch.zeros(2, 3), quaternion=torch.zeros(2, 4), open_logit=torch.zeros(2),
+                          heatmap=heatmap, centres=centres)
+    near = heatmap_near_target(output, torch.zeros(2, 3))
+    assert torch.allclose(near, torch.tensor([0.8, 0.4]))  # 2 cm and 2.9 cm in, 4 cm and 50 cm out
+    assert torch.allclose(heatmap_near_target(output, torch.zeros(2, 3), radius=0.05), torch.tensor([0.8, 1.0]))
+
+
 def test_bf16_precision_trains_and_other_precisions_are_refused(two_tasks, tmp_path):
     with pytest.raises(ValueError, match="precision"):
         TrainerConfig(precision="fp16")
