@@ -5,7 +5,7 @@
 
 Writes ``sugar_policy/weights/NAME/``: ``model.safetensors`` (the run's latest weights in fp16), ``pretrained.json``
 and ``provenance.json`` (the commands, the corpus's sub-corpora with their seeds, counts and options, the run's
-config, steps and commit, the weights' SHA-256, their size and the ``pretrain-eval`` numbers).
+config, steps and commit, notes, the weights' SHA-256, their size and the ``pretrain-eval`` numbers).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ def main() -> None:
     parser.add_argument("--commit", required=True, help="commit the run was trained at")
     parser.add_argument("--command", action="append", default=[], help="a command that made it (repeat)")
     parser.add_argument("--wall-seconds", type=float, required=True, help="wall time of the pre-training run")
+    parser.add_argument("--note", action="append", default=[], help="what a reader should know about the run (repeat)")
     args = parser.parse_args()
     layout = RunLayout(args.run)
     config = json.loads(layout.config.read_text())
@@ -58,7 +59,8 @@ def main() -> None:
     weights = tmp / WEIGHTS_FILE
     write_json_atomic(tmp / PROVENANCE_FILE, {
         "name": args.name, "commands": args.command, "commit": args.commit, "steps": model.step,
-        "wall_seconds": args.wall_seconds, "sha256": sha256_of(weights), "bytes": weights.stat().st_size,
+        "wall_seconds": args.wall_seconds, "notes": args.note, "sha256": sha256_of(weights),
+        "bytes": weights.stat().st_size,
         "dtype": "float16", "parameters": sum(p.numel() for p in model.parameters()),
         "corpus": corpus_summary(Path(config["pretrain"]["data"])), "pretrain_config": config["pretrain"],
         "model_config": config["model"], "evaluation": {k: evaluation[k] for k in
