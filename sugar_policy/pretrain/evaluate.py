@@ -7,7 +7,8 @@ on, seeds never used in training).
 - **grounding** (``heldout-multi``): one referring expression per scene; IoU of the predicted mask, Acc@0.25,
   Acc@0.5, and Acc@0.5 per expression type (attribute, superlative, relation); beside them ``pick``, the share
   whose highest mean logit over an object's points is on the named object: the choice of object apart from the
-  quality of its mask;
+  quality of its mask; and ``*_snapped``, the same metrics for the mask replaced by the instance head's mask that
+  overlaps it most (``model.snap_to_instances``);
 - **places** (``heldout-multi``, only for a model with the place head): one place phrase of each kind per scene
   (``side`` and ``far_side``, whichever kinds the run trained on); the located point's distance from the named one
   (cm) and the share within 5 cm, over all phrases and per kind;
@@ -158,6 +159,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         },
         "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
                       "miou": totals.mean("grounding_iou"), "pick": totals.mean("grounding_pick"),
+                      **{f"{name}_snapped": totals.mean(f"grounding_{name}_snapped") for name in ("acc_25", "acc_50")},
+                      "miou_snapped": totals.mean("grounding_iou_snapped"),
                       **{f"acc_50_{label}": totals.mean(f"grounding_acc_50_{label}") for label in label_names},
                       **{f"pick_{label}": totals.mean(f"grounding_pick_{label}") for label in label_names},
                       **{f"expressions_{label}": len(totals.values.get(f"grounding_acc_50_{label}", []))

@@ -4,7 +4,8 @@
 - recognition: the [txt] output of a single object's full (unmasked) encoding against the teacher's sentence
   embeddings of category prompts (``a cube``, ``a teddy bear``, ...): nearest by cosine, top-1 / top-5;
 - grounding: the predicted mask (sigmoid > 0.5) of the referred object against its points: IoU, Acc@0.25,
-  Acc@0.5;
+  Acc@0.5; the same for the mask snapped to the instance query that overlaps it most (``*_snapped``,
+  ``model.snap_to_instances``);
 - instances: predicted instances are queries with objectness > 0.5 and their masks (sigmoid > 0.5); mean IoU of
   the object instances after Hungarian matching on IoU (0 for a missed one), and AP@0.5 over the dataset with
   predictions ranked by objectness (a prediction that covers the kept table is neither right nor wrong);
@@ -26,6 +27,7 @@ from scipy.optimize import linear_sum_assignment
 
 from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainBatch, PretrainDataset
 from sugar_policy.pretrain.losses import chamfer_with_colour, object_scores
+from sugar_policy.pretrain.model import snap_to_instances
 from sugar_policy.pretrain.text_bank import TextBank
 
 VALIDATION_SEED = 12345
@@ -51,6 +53,12 @@ def heldout_categories(corpus_root: str | Path) -> set[str]:
     manifest = json.loads((Path(corpus_root) / "catalogue.json").read_text())
     seen = {e["category"] for e in manifest if e["split"] == "train"}
     return {e["category"] for e in manifest} - seen
+
+
+def mask_iou_rows(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(E,) IoU of each row of (E, N) bool masks with the same row of ``target`` (0 where both are empty)."""
+    inter = (pred & target).sum(1).float()
+    return inter / (pred | target).sum(1).float().clamp_min(1)
 
 
 def mask_iou(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -119,15 +127,17 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
     features = model.point_features(batch.points, encoding)
     logits = model.ground(encoding, features, batch.expression_tokens, batch.expression_padding)
     valid = batch.expression_valid
+    ins = model.instances(encoding, features)
     if bool(valid.any()):
-        pred, target = logits[valid] > 0, batch.expression_target[valid]
-        inter = (pred & target).sum(1).float()
-        union = (pred | target).sum(1).float().clamp_min(1)
-        iou = inter / union
-        totals.add("grounding_iou", iou)
-        totals.add("grounding_acc_25", (iou >= 0.25).float())
-        hit_50 = (iou >= 0.5).float()
-        totals.add("grounding_acc_50", hit_50)
+        target = batch.expression_target[valid]
+        hits = {}
+        for suffix, pred in (("", logits[valid] > 0), ("_snapped", snap_to_instances(logits, ins.mask_logits)[valid])):
+            iou = mask_iou_rows(pred, target)
+            hits[suffix] = (iou >= 0.5).float()
+            totals.add(f"grounding_iou{suffix}", iou)
+            totals.add(f"grounding_acc_25{suffix}", (iou >= 0.25).float())
+            totals.add(f"grounding_acc_50{suffix}", hits[suffix])
+        hit_50 = hits[""]
         picked = picked_object_hits(logits[valid], target, [object_masks[b] for b in valid.nonzero()[:, 0].tolist()])
         totals.add("grounding_pick", picked)
         if expression_labels is not None:
@@ -144,7 +154,6 @@ def scene_tasks(model, batch: PretrainBatch, object_masks: list[torch.Tensor], p
             for kind, distance in zip(place_kinds, centimetres.tolist(), strict=True):
                 totals.add(f"place_error_cm_{kind}", distance)
                 totals.add(f"place_acc_5cm_{kind}", float(distance <= 5))
-    ins = model.instances(encoding, features)
     keep = ins.objectness_logits > 0
     for b in range(len(batch)):
         pred = ins.mask_logits[b][keep[b]] > 0

@@ -98,6 +98,23 @@ class InstancePrediction:
     """(B, Q, F) in the text teacher's space."""
 
 
+def snap_to_instances(ground_logits: torch.Tensor, instance_mask_logits: torch.Tensor) -> torch.Tensor:
+    """(B, E, N) grounding masks, each replaced by the instance query's mask that overlaps it most (IoU).
+
+    ``ground_logits`` (B, E, N) from ``ground``; ``instance_mask_logits`` (B, Q, N) from ``instances``. Every
+    query takes part, whatever its objectness. A grounding mask that no query's mask overlaps is kept as it is.
+    The instance head segments whole objects better than the grounding head outlines them, and the grounding
+    head chooses the object."""
+    ground = ground_logits > 0  # B E N
+    queries = (instance_mask_logits > 0).float()  # B Q N
+    inter = torch.einsum("ben,bqn->beq", ground.float(), queries)
+    union = ground.sum(-1, keepdim=True) + queries.sum(-1)[:, None] - inter  # B E Q
+    iou = inter / union.clamp_min(1)
+    best_iou, best = iou.max(-1)  # B E
+    snapped = torch.gather(queries.bool(), 1, best[..., None].expand(-1, -1, ground.shape[-1]))
+    return torch.where(best_iou[..., None] > 0, snapped, ground)
+
+
 @dataclass
 class GraspPrediction:
     """Per point: whether it has a grasp, the grasp position relative to the point and its 6D rotation."""

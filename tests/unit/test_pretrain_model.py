@@ -6,7 +6,7 @@ import torch
 from sugar_policy.model.config import ModelConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.pretrain import losses
-from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
+from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel, snap_to_instances
 
 TINY = ModelConfig(num_points=128, num_groups=16, group_size=8, dim=32, depth=2, heads=2,
                    pointnet_widths=(16, 16, 32), drop_path=0.0, text_dim=12, max_text_tokens=6)
@@ -149,3 +149,21 @@ def test_one_tiny_batch_is_overfitted_on_every_task():
     last = {k: float(v.detach()) for k, v in task_losses(model, batch, mask).items()}
     for task in first:
         assert last[task] < 0.5 * first[task], (task, first[task], last[task])
+
+
+def test_a_grounding_mask_snaps_to_the_instance_mask_that_overlaps_it_most():
+    def logits(rows, n=6):
+        out = torch.full((len(rows), n), -1.0)
+        for r, points in enumerate(rows):
+            out[r, list(points)] = 1.0
+        return out
+
+    queries = torch.stack([logits([{0, 1, 2}, {3, 4}, set()]), logits([{0}, set(), set()])])  # B=2, Q=3, N=6
+    ground = torch.stack([logits([{0, 1, 5}, {4}]), logits([{5}, {0, 1}])])  # B=2, E=2
+    snapped = snap_to_instances(ground, queries)
+    assert snapped.shape == (2, 2, 6) and snapped.dtype == torch.bool
+    # IoU 2/4 with {0, 1, 2} beats 0 with {3, 4}; {4}: 1/2 with {3, 4}
+    assert snapped[0, 0].nonzero().flatten().tolist() == [0, 1, 2]
+    assert snapped[0, 1].nonzero().flatten().tolist() == [3, 4]
+    assert snapped[1, 0].nonzero().flatten().tolist() == [5]  # no query overlaps it: kept
+    assert snapped[1, 1].nonzero().flatten().tolist() == [0]  # the only overlapping query, though smaller

@@ -136,7 +136,8 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
         json.dumps(report))
     assert set(saved["grounding"]) >= {"acc_25", "acc_50", "miou"}
     grounding = saved["grounding"]
-    for value in (grounding["acc_25"], grounding["acc_50"], grounding["miou"], saved["instances"]["miou"]):
+    for value in (grounding["acc_25"], grounding["acc_50"], grounding["miou"], saved["instances"]["miou"],
+                  grounding["acc_25_snapped"], grounding["acc_50_snapped"], grounding["miou_snapped"]):
         assert 0 <= value <= 1
     counts = {kind: grounding[f"expressions_{kind}"] for kind in ("attribute", "superlative", "relation")}
     assert sum(counts.values()) == grounding["expressions"]
