@@ -32,6 +32,40 @@ def corpus_summary(data: Path) -> dict:
     return summary
 
 
+def ship(run: str | Path, name: str, evaluation_file: str | Path, commit: str, commands: list[str],
+         wall_seconds: float, notes: list[str] = (), root: Path = WEIGHTS_ROOT) -> Path:
+    """Write ``root/SHIPPED[name]`` from run ``run``'s latest weights and its ``pretrain-eval`` JSON; the folder
+    is replaced in one rename, so an interrupted call leaves the previous one."""
+    if name not in SHIPPED:
+        raise ValueError(f"{name!r} is not a shipped name; add it to SHIPPED first: {sorted(SHIPPED)}")
+    config = json.loads(RunLayout(run).config.read_text())
+    model = load_pretrained_model(run)
+    evaluation = json.loads(Path(evaluation_file).read_text())
+    if evaluation["meta"]["step"] != model.step:
+        raise ValueError(f"{evaluation_file} scored step {evaluation['meta']['step']}, "
+                         f"the run's latest is {model.step}")
+    target = root / SHIPPED[name]
+    tmp = target.with_name(f".{target.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_model(model.half(), str(tmp / WEIGHTS_FILE))
+    (tmp / WEIGHTS_FILE).chmod(0o644)  # readable by whoever installs the package
+    marker = json.loads((model.source / PRETRAINED_FILE).read_text())
+    write_json_atomic(tmp / PRETRAINED_FILE, marker)
+    weights = tmp / WEIGHTS_FILE
+    write_json_atomic(tmp / PROVENANCE_FILE, {
+        "name": name, "commands": list(commands), "commit": commit, "steps": model.step,
+        "wall_seconds": wall_seconds, "notes": list(notes), "sha256": sha256_of(weights),
+        "bytes": weights.stat().st_size, "dtype": "float16", "parameters": sum(p.numel() for p in model.parameters()),
+        "corpus": corpus_summary(Path(config["pretrain"]["data"])), "pretrain_config": config["pretrain"],
+        "model_config": config["model"], "evaluation": {k: evaluation[k] for k in
+                                                        ("recognition", "grounding", "instances", "grasps")},
+    })
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.replace(target)
+    return target
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True)
@@ -42,32 +76,10 @@ def main() -> None:
     parser.add_argument("--wall-seconds", type=float, required=True, help="wall time of the pre-training run")
     parser.add_argument("--note", action="append", default=[], help="what a reader should know about the run (repeat)")
     args = parser.parse_args()
-    layout = RunLayout(args.run)
-    config = json.loads(layout.config.read_text())
-    model = load_pretrained_model(args.run)
-    evaluation = json.loads(Path(args.eval).read_text())
-    if evaluation["meta"]["step"] != model.step:
-        raise SystemExit(f"{args.eval} scored step {evaluation['meta']['step']}, the run's latest is {model.step}")
-    target = WEIGHTS_ROOT / SHIPPED[args.name]
-    tmp = target.with_name(f".{target.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_model(model.half(), str(tmp / WEIGHTS_FILE))
-    (tmp / WEIGHTS_FILE).chmod(0o644)  # readable by whoever installs the package
-    marker = json.loads((model.source / PRETRAINED_FILE).read_text())
-    write_json_atomic(tmp / PRETRAINED_FILE, marker)
-    weights = tmp / WEIGHTS_FILE
-    write_json_atomic(tmp / PROVENANCE_FILE, {
-        "name": args.name, "commands": args.command, "commit": args.commit, "steps": model.step,
-        "wall_seconds": args.wall_seconds, "notes": args.note, "sha256": sha256_of(weights),
-        "bytes": weights.stat().st_size,
-        "dtype": "float16", "parameters": sum(p.numel() for p in model.parameters()),
-        "corpus": corpus_summary(Path(config["pretrain"]["data"])), "pretrain_config": config["pretrain"],
-        "model_config": config["model"], "evaluation": {k: evaluation[k] for k in
-                                                        ("recognition", "grounding", "instances", "grasps")},
-    })
-    shutil.rmtree(target, ignore_errors=True)
-    tmp.replace(target)
+    try:
+        target = ship(args.run, args.name, args.eval, args.commit, args.command, args.wall_seconds, args.note)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     print(f"wrote {target} ({(target / WEIGHTS_FILE).stat().st_size} bytes)")
 
 

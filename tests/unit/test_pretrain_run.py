@@ -262,3 +262,36 @@ def test_a_run_from_another_runs_weights_with_the_choice_loss(corpus, run, tmp_p
         pretrain(replace(config_for(corpus, tmp_path / "other"), init=str(run), places_per_scene=1,
                          place_kinds=("far_side",)))
     assert not (tmp_path / "other").exists()
+
+
+def test_shipping_a_run_writes_fp16_weights_with_their_hash_and_provenance(run, corpus, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from sugar_policy.pretrain.shipped import sha256_of
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "ship_pretrained.py"
+    spec = importlib.util.spec_from_file_location("ship_pretrained", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    evaluation = tmp_path / "eval.json"
+    evaluate_pretrained(PretrainEvalConfig(checkpoint=str(run), data=str(corpus), out=str(evaluation), samples=2,
+                                           grasp_objects=0, device="cpu"))
+    target = script.ship(run, "sugar-cpu", evaluation, "abc123", ["sugar-bc pretrain ..."], 12.5,
+                         notes=["a test run"], root=tmp_path / "weights")
+    record = json.loads((target / "provenance.json").read_text())
+    assert record["sha256"] == sha256_of(target / "model.safetensors") and record["notes"] == ["a test run"]
+    assert record["steps"] == 6 and record["commit"] == "abc123" and {"single", "multi"} <= set(record["corpus"])
+    assert {t.dtype for t in load_file(target / "model.safetensors").values() if t.is_floating_point()} == {
+        torch.float16}
+    shipped, original = load_pretrained_model(target), load_pretrained_model(run)
+    key = "encoder.blocks.0.attn.q.weight"
+    assert torch.equal(shipped.state_dict()[key], original.state_dict()[key].half().float())
+    stale = json.loads(evaluation.read_text())
+    stale["meta"]["step"] = 3
+    evaluation.write_text(json.dumps(stale))
+    with pytest.raises(ValueError, match="scored step 3"):
+        script.ship(run, "sugar-cpu", evaluation, "def456", ["x"], 1.0, root=tmp_path / "weights")
+    assert json.loads((target / "provenance.json").read_text())["commit"] == "abc123"  # the earlier one is kept
+    with pytest.raises(ValueError, match="not a shipped name"):
+        script.ship(run, "mine", evaluation, "abc123", ["x"], 1.0, root=tmp_path / "weights")
