@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 from safetensors.torch import save_model
@@ -32,8 +33,8 @@ def corpus_summary(data: Path) -> dict:
     return summary
 
 
-def ship(run: str | Path, name: str, evaluation_file: str | Path, commit: str, commands: list[str],
-         wall_seconds: float, notes: list[str] = (), root: Path = WEIGHTS_ROOT) -> Path:
+def ship(run: str | Path, name: str, evaluation_file: str | Path, commit: str, commands: Sequence[str],
+         wall_seconds: float, notes: Sequence[str] = (), root: Path = WEIGHTS_ROOT) -> Path:
     """Write ``root/SHIPPED[name]`` from run ``run``'s latest weights and its ``pretrain-eval`` JSON; the folder
     is replaced in one rename, so an interrupted call leaves the previous one."""
     if name not in SHIPPED:
