@@ -18,7 +18,10 @@ on, seeds never used in training).
   same number of grasps drawn at random from the object's antipodal library is the baseline. Both open the
   gripper fully (the model predicts no width). Beside them, for each predicted grasp, the library grasp nearest
   to its position: the median distance to it and its lift rate, which say whether the predictions miss by place
-  (the nearest library grasps lift, the predictions do not) or pick places where grasps are hard.
+  (the nearest library grasps lift, the predictions do not) or pick places where grasps are hard. ``refined``: the
+  ``grasp_candidates`` highest-logit grasps refined on the object's cloud (``sugar_envs.scenes.cloud_grasps``),
+  the ``grasps_per_object`` best-scoring of them tried. Two model-free controls say what the model adds:
+  ``topdown_centroid``, straight down above the cloud's centroid at random yaws, and the same refined.
 
 The clouds are shown as the corpus recorded them, in the robot's frame (no rotation about the vertical): the
 expressions name the robot's left and right, which a rotated cloud no longer has. The table is kept half the time,
@@ -91,16 +94,22 @@ class PretrainEvalConfig:
     """Objects of ``heldout-single`` whose grasps are tried in the simulator (0: skip the grasp test)."""
     grasps_per_object: int = 4
     """Predicted (and random library) grasps tried per object."""
+    grasp_candidates: int = 16
+    """Predicted grasps (highest logits) refined on the cloud, of which the ``grasps_per_object`` best-scoring
+    ones are tried as the refined grasps (``sugar_envs.scenes.cloud_grasps``)."""
     batch_size: int = 16
     """Clouds per forward pass."""
     device: str = "auto"
     """``auto``, ``cpu`` or ``cuda``."""
 
     def __post_init__(self) -> None:
-        for name in ("samples", "grasp_objects", "grasps_per_object", "batch_size"):
+        for name in ("samples", "grasp_objects", "grasps_per_object", "grasp_candidates", "batch_size"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "grasp_objects" else 1):
                 raise ValueError(f"{name} must be an int >= {0 if name == 'grasp_objects' else 1}, got {value!r}")
+        if self.grasp_candidates < self.grasps_per_object:
+            raise ValueError(f"grasp_candidates ({self.grasp_candidates}) must be at least grasps_per_object "
+                             f"({self.grasps_per_object})")
         if self.split not in SPLIT_GROUPS:
             raise ValueError(f"split must be one of {sorted(SPLIT_GROUPS)}, got {self.split!r}")
         if not self.out.endswith(".json"):
@@ -226,9 +235,11 @@ def nearest_by_position(pose: np.ndarray, library: np.ndarray) -> tuple[int, flo
 
 def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config: PretrainEvalConfig,
                      device) -> dict:
-    """Lift rates of the predicted grasps, of random antipodal library grasps and of the library grasps nearest
-    to the predicted ones, on held-out single objects."""
+    """Lift rates, on held-out single objects, of the predicted grasps, of the same refined on the cloud, of random
+    antipodal library grasps, of the library grasps nearest to the predicted ones, and of top-down grasps at the
+    cloud's centroid unrefined and refined (model-free controls)."""
     from sugar_envs.scenes.catalogue import load_catalogue
+    from sugar_envs.scenes.cloud_grasps import refine_grasps, topdown_centroid_grasps
     from sugar_envs.scenes.generate import library_seed, object_mesh, pose_matrix
     from sugar_envs.scenes.grasp_check import lift_trial
     from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, grasp_library
@@ -236,35 +247,41 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     catalogue = load_catalogue(single.info["options"]["catalogue"]).by_key()
     library_size = int(single.info["options"]["grasp_library_size"])
     rng = np.random.default_rng(VALIDATION_SEED)
-    predicted, random_lifts, nearest_lifts, distances, objects = [], [], [], [], 0
+    yaw_rng = np.random.default_rng(VALIDATION_SEED + 1)  # its own stream: the random library picks stay as they were
+    lifts: dict[str, list[bool]] = {"predicted": [], "refined": [], "random": [], "nearest_library": [],
+                                    "topdown_centroid": [], "topdown_centroid_refined": []}
+    distances, objects = [], 0
     count = config.grasps_per_object
     for i in tqdm(range(min(config.grasp_objects, len(single))), desc="grasp lift tests", unit="object"):
         sample = single.sample(i)
         described = sample["objects"][0]
         obj = catalogue[described["key"]]
         to_object = np.linalg.inv(pose_matrix(described["pose"]))
+        xyz = sample["points"][:, :3].astype(np.float64)
         with torch.no_grad():
-            world = predicted_grasps(model, sample, grouping, count, device)
+            candidates = predicted_grasps(model, sample, grouping, config.grasp_candidates, device)
         library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key))
         picks = rng.choice(len(library), size=min(count, len(library)), replace=False) if len(library) else []
-        for pose in world:
-            local = to_object @ pose
-            predicted.append(lift_trial(obj, local, PANDA_MAX_OPENING).lifted)
-            if len(library):
-                index, distance = nearest_by_position(local, library.poses.astype(np.float64))
-                nearest_lifts.append(lift_trial(obj, library.poses[index].astype(np.float64),
-                                                PANDA_MAX_OPENING).lifted)
-                distances.append(distance)
-        for j in picks:
-            random_lifts.append(lift_trial(obj, library.poses[j].astype(np.float64), PANDA_MAX_OPENING).lifted)
+        topdown = topdown_centroid_grasps(xyz, yaw_rng.uniform(0, np.pi, size=count))
+        tried = {"predicted": candidates[:count], "refined": refine_grasps(candidates, xyz, count),
+                 "topdown_centroid": topdown, "topdown_centroid_refined": refine_grasps(topdown, xyz, count),
+                 "random": library.poses[picks].astype(np.float64)}
+        if len(library):
+            nearest = [nearest_by_position(to_object @ pose, library.poses.astype(np.float64))
+                       for pose in candidates[:count]]
+            tried["nearest_library"] = library.poses[[index for index, _ in nearest]].astype(np.float64)
+            distances += [distance for _, distance in nearest]
+        for name, poses in tried.items():
+            in_object = poses if name in ("random", "nearest_library") else to_object @ poses
+            lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in in_object]
         objects += 1
-    def rate(lifts: list[bool]) -> float:
-        return float(np.mean(lifts)) if lifts else float("nan")
 
-    return {"predicted_lift_rate": rate(predicted), "random_lift_rate": rate(random_lifts),
-            "nearest_library_lift_rate": rate(nearest_lifts),
+    def rate(outcomes: list[bool]) -> float:
+        return float(np.mean(outcomes)) if outcomes else float("nan")
+
+    return {**{f"{name}_lift_rate": rate(outcomes) for name, outcomes in lifts.items()},
             "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
-            "objects": objects, "predicted_trials": len(predicted), "random_trials": len(random_lifts)}
+            "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"])}
 
 
 def format_report(report: dict) -> str:

@@ -1,5 +1,6 @@
-"""``pretrain-eval``'s grasp test in the simulator: the shipped checkpoint's predicted grasps, random library grasps
-and the library grasps nearest to the predicted ones, each tried in a close-and-lift on generated single objects."""
+"""``pretrain-eval``'s grasp test in the simulator: the shipped checkpoint's predicted grasps, the same refined on
+the cloud, random library grasps, the library grasps nearest to the predicted ones and two top-down controls, each
+tried in a close-and-lift on generated single objects."""
 
 import numpy as np
 import pytest
@@ -36,7 +37,8 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
     rates = grasp_lift_rates(model, CorpusArrays(root), GroupingSpec(mc.num_points, mc.num_groups, mc.group_size),
                              config, "cpu")
     assert rates["objects"] == 2 and rates["predicted_trials"] == 6 and rates["random_trials"] == 6
-    for name in ("predicted_lift_rate", "random_lift_rate", "nearest_library_lift_rate"):
+    names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined")
+    for name in (f"{n}_lift_rate" for n in names):
         assert 0 <= rates[name] <= 1
     assert rates["random_lift_rate"] > 0  # most antipodal library grasps lift (0.82 on the default held-out split)
     assert 0 <= rates["nearest_library_distance_cm"] < 20
