@@ -27,6 +27,7 @@ from scipy.optimize import linear_sum_assignment
 
 from sugar_policy.pretrain.data import CorpusArrays, GroupingSpec, PretrainBatch, PretrainDataset
 from sugar_policy.pretrain.losses import chamfer_with_colour, object_scores
+from sugar_policy.pretrain.masks import mask_iou, mask_iou_rows
 from sugar_policy.pretrain.model import snap_to_instances
 from sugar_policy.pretrain.text_bank import TextBank
 
@@ -53,20 +54,6 @@ def heldout_categories(corpus_root: str | Path) -> set[str]:
     manifest = json.loads((Path(corpus_root) / "catalogue.json").read_text())
     seen = {e["category"] for e in manifest if e["split"] == "train"}
     return {e["category"] for e in manifest} - seen
-
-
-def mask_iou_rows(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """(E,) IoU of each row of (E, N) bool masks with the same row of ``target`` (0 where both are empty)."""
-    inter = (pred & target).sum(1).float()
-    return inter / (pred | target).sum(1).float().clamp_min(1)
-
-
-def mask_iou(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """(P, K) IoU between (P, N) and (K, N) bool masks."""
-    p, t = pred.float(), target.float()
-    inter = p @ t.T
-    union = p.sum(1)[:, None] + t.sum(1)[None, :] - inter
-    return torch.where(union > 0, inter / union.clamp_min(1), torch.zeros_like(inter))
 
 
 def average_precision(scores: list[float], hits: list[bool], positives: int) -> float:

@@ -33,6 +33,7 @@ from sugar_policy.model.config import ModelConfig
 from sugar_policy.model.policy import HEATMAP_TEMPERATURE
 from sugar_policy.model.transformer import Block, Encoding, PointEncoder, PromptDecoder, init_weights
 from sugar_policy.pretrain.losses import interpolate_features
+from sugar_policy.pretrain.masks import mask_iou
 from sugar_policy.strict import reject_unknown_keys
 
 
@@ -106,12 +107,9 @@ def snap_to_instances(ground_logits: torch.Tensor, instance_mask_logits: torch.T
     The instance head segments whole objects better than the grounding head outlines them, and the grounding
     head chooses the object."""
     ground = ground_logits > 0  # B E N
-    queries = (instance_mask_logits > 0).float()  # B Q N
-    inter = torch.einsum("ben,bqn->beq", ground.float(), queries)
-    union = ground.sum(-1, keepdim=True) + queries.sum(-1)[:, None] - inter  # B E Q
-    iou = inter / union.clamp_min(1)
-    best_iou, best = iou.max(-1)  # B E
-    snapped = torch.gather(queries.bool(), 1, best[..., None].expand(-1, -1, ground.shape[-1]))
+    queries = instance_mask_logits > 0  # B Q N
+    best_iou, best = mask_iou(ground, queries).max(-1)  # B E
+    snapped = torch.gather(queries, 1, best[..., None].expand(-1, -1, ground.shape[-1]))
     return torch.where(best_iou[..., None] > 0, snapped, ground)
 
 

@@ -3,6 +3,7 @@ resumed run equal to an uninterrupted one, strict config reload, loading into th
 ``pretrain-eval``'s report."""
 
 import csv
+import itertools
 import json
 from dataclasses import replace
 
@@ -19,7 +20,8 @@ from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
 from sugar_policy.pretrain.batch import SamplePrepConfig
 from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained, target_group
-from sugar_policy.pretrain.metrics import average_precision, mask_iou, picked_object_hits
+from sugar_policy.pretrain.masks import mask_iou, mask_iou_rows
+from sugar_policy.pretrain.metrics import average_precision, picked_object_hits
 from sugar_policy.pretrain.objective import PretrainLossConfig
 from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
@@ -187,6 +189,20 @@ def test_average_precision_and_iou_by_hand():
     a = torch.tensor([[1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
     b = torch.tensor([[1, 0, 1, 0]], dtype=torch.bool)
     assert mask_iou(a, b).tolist() == [[pytest.approx(1 / 3)], [0.0]]
+
+
+def test_batched_and_row_iou_match_a_loop():
+    generator = torch.Generator().manual_seed(0)
+    pred = torch.rand(2, 3, 9, generator=generator) > 0.5
+    target = torch.rand(2, 4, 9, generator=generator) > 0.6
+    target[1, 2] = False  # an empty mask
+    iou = mask_iou(pred, target)
+    for b, p, k in itertools.product(range(2), range(3), range(4)):
+        union = (pred[b, p] | target[b, k]).sum().item()
+        expected = (pred[b, p] & target[b, k]).sum().item() / union if union else 0.0
+        assert iou[b, p, k].item() == pytest.approx(expected)
+    rows = mask_iou_rows(pred[0], target[0, :3])
+    assert rows.tolist() == pytest.approx([iou[0, e, e].item() for e in range(3)])
 
 
 def test_the_picked_object_is_the_one_with_the_highest_mean_logit_by_hand():
