@@ -1,6 +1,6 @@
 """Grasps refined on an observed point cloud: a local search around a predicted TCP pose for a hand pose that
-touches no point, holds points between its pads with contacts facing the closing axis, and closes near the cloud's
-centroid.
+touches no point, holds points between its rubber pads with contacts facing the closing axis, and closes near the
+cloud's centroid.
 
 It needs no mesh, only the cloud the policy saw, so it is a decoding step a policy can run on a real robot. The
 hand is ``grasps``'s three boxes opened fully (``PANDA_MAX_OPENING``: the fingers of ``grasp_check.lift_trial``
@@ -27,6 +27,7 @@ from sugar_envs.scenes.grasps import (
     FINGER_THICKNESS,
     FINGER_WIDTH,
     FINGER_Z,
+    PAD_Z,
     PALM_EXTENTS,
     PALM_Z,
     PANDA_MAX_OPENING,
@@ -43,6 +44,9 @@ class CloudRefineConfig:
     """Shifts (m) along the TCP x axis (across the finger pads) tried."""
     depth_offsets: tuple[float, ...] = (0.0, -0.01, 0.01, 0.02)
     """Shifts (m) along the approach axis tried (positive: the object deeper between the fingers)."""
+    contact_z: tuple[float, float] = PAD_Z
+    """TCP-frame z range (m) in which the points between the fingers count as held and as contacts: by default the
+    rubber pads, where the fingers touch."""
     margin: float = 0.003
     """Gap (m) kept between every cloud point and the hand's boxes."""
     contact_band: float = 0.004
@@ -67,6 +71,9 @@ class CloudRefineConfig:
             values = getattr(self, name)
             if not values or not all(np.isfinite(v) for v in values):
                 raise ValueError(f"{name} must be a non-empty tuple of finite numbers, got {values!r}")
+        if not FINGER_Z[0] <= self.contact_z[0] < self.contact_z[1] <= FINGER_Z[1]:
+            raise ValueError(f"contact_z must be an increasing range within the fingers' {FINGER_Z} m, "
+                             f"got {self.contact_z}")
         if not 0 <= self.margin < PANDA_MAX_OPENING / 4:
             raise ValueError(f"margin must be in [0, {PANDA_MAX_OPENING / 4}) m, got {self.margin}")
         if not self.contact_band > 0:
@@ -108,7 +115,7 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
         for dz in config.depth_offsets:
             for dx in config.lateral_offsets:
                 x, y, z = (base - (dx, 0.0, dz)).T
-                pads = (np.abs(x) < FINGER_WIDTH / 2) & (z > FINGER_Z[0]) & (z < FINGER_Z[1])
+                pads = (np.abs(x) < FINGER_WIDTH / 2) & (z > config.contact_z[0]) & (z < config.contact_z[1])
                 between = pads & (np.abs(y) < half + FINGER_THICKNESS)
                 if between.sum() < config.min_points:
                     continue

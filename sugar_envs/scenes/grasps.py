@@ -57,6 +57,9 @@ FINGER_THICKNESS = 0.0152
 """Finger box size (m) along the closing axis y, from the pad's inner face outward (the rubber pad's)."""
 FINGER_Z = (-0.0374, 0.0095)
 """TCP-frame z range (m) of the finger boxes: from the palm's front face to the fingertip."""
+PAD_Z = (-0.0090, 0.0095)
+"""TCP-frame z range (m) of the rubber pads, the part of each finger that touches (below them the real fingers
+recede, see ``grasp_check``)."""
 DEFAULT_CLEARANCE = 0.002
 """Gap (m) between a finger's inner face and its contact point in the hand model."""
 

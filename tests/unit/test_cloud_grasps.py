@@ -11,7 +11,7 @@ from sugar_envs.scenes.cloud_grasps import (
     refine_on_cloud,
     topdown_centroid_grasps,
 )
-from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, _points_in_hand
+from sugar_envs.scenes.grasps import FINGER_Z, PANDA_MAX_OPENING, _points_in_hand
 
 
 def box_surface(extents, count=4000, seed=0) -> np.ndarray:
@@ -72,6 +72,15 @@ def test_nothing_refines_on_an_object_wider_than_the_hand():
     assert np.array_equal(refine_grasps(start, cloud, 2), start)
 
 
+def test_only_points_level_with_the_pads_are_held():
+    plate = box_surface((0.03, 0.03, 0.004))
+    start = topdown_centroid_grasps(plate, np.array([0.4]), depth=0.022)[0]  # the plate 2 cm behind the TCP
+    only_here = CloudRefineConfig(depth_offsets=(0.0,))
+    assert refine_on_cloud(start, plate, cloud_normals(plate), only_here)[0] is None  # behind the pads
+    whole_fingers = CloudRefineConfig(depth_offsets=(0.0,), contact_z=FINGER_Z)
+    assert refine_on_cloud(start, plate, cloud_normals(plate), whole_fingers)[0] is not None
+
+
 def test_refined_grasps_come_first_best_score_first_then_the_rest_in_order():
     cloud = box_surface((0.04, 0.03, 0.06))
     good = topdown_centroid_grasps(cloud, np.array([0.2, 1.4]))
@@ -94,6 +103,8 @@ def test_bad_input_is_refused():
         refine_grasps(topdown_centroid_grasps(cloud, np.zeros(2)), cloud, 3)
     with pytest.raises(ValueError, match="margin"):
         CloudRefineConfig(margin=-0.001)
+    with pytest.raises(ValueError, match="contact_z"):
+        CloudRefineConfig(contact_z=(0.0, 0.05))
     with pytest.raises(ValueError, match="yaw_degrees"):
         CloudRefineConfig(yaw_degrees=())
     with pytest.raises(ValueError, match="xyz"):
