@@ -285,9 +285,9 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
 
 
 def format_report(report: dict) -> str:
-    lines = [f"{'task':<12} {'metric':<28} {'value':>8}"]
+    lines = [f"{'task':<12} {'metric':<36} {'value':>8}"]
     for task in ("recognition", "grounding", "instances", "grasps", "places"):
         for name, value in report.get(task, {}).items():
             text = f"{value:8.3f}" if isinstance(value, float) else f"{value:>8}"
-            lines.append(f"{task:<12} {name:<28} {text}")
+            lines.append(f"{task:<12} {name:<36} {text}")
     return "\n".join(lines)
