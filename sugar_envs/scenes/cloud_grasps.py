@@ -105,12 +105,12 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
                     config: CloudRefineConfig = CloudRefineConfig()) -> tuple[np.ndarray | None, float]:
     """The best-scoring candidate near ``pose`` (4x4 TCP pose, the cloud's frame) and its score; (None, -inf) when
     no candidate holds ``min_points`` points between the pads with no point in the grown hand boxes."""
-    xyz = np.asarray(xyz, dtype=np.float64)
+    xyz, pose = np.asarray(xyz, dtype=np.float64), np.asarray(pose, dtype=np.float64)
     half, m = PANDA_MAX_OPENING / 2, config.margin
     centroid = xyz.mean(axis=0)
     best, best_score = None, -np.inf
     for yaw in np.radians(config.yaw_degrees):
-        turned = _turn(np.asarray(pose, dtype=np.float64), yaw)
+        turned = _turn(pose, yaw)
         base = (xyz - turned[:3, 3]) @ turned[:3, :3]  # the cloud in the turned TCP frame
         for dz in config.depth_offsets:
             for dx in config.lateral_offsets:

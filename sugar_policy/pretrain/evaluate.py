@@ -263,17 +263,17 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
         library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key))
         picks = rng.choice(len(library), size=min(count, len(library)), replace=False) if len(library) else []
         topdown = topdown_centroid_grasps(xyz, yaw_rng.uniform(0, np.pi, size=count))
-        tried = {"predicted": candidates[:count], "refined": refine_grasps(candidates, xyz, count),
-                 "topdown_centroid": topdown, "topdown_centroid_refined": refine_grasps(topdown, xyz, count),
+        tried = {"predicted": to_object @ candidates[:count],  # every kind in the object's frame
+                 "refined": to_object @ refine_grasps(candidates, xyz, count),
+                 "topdown_centroid": to_object @ topdown,
+                 "topdown_centroid_refined": to_object @ refine_grasps(topdown, xyz, count),
                  "random": library.poses[picks].astype(np.float64)}
         if len(library):
-            nearest = [nearest_by_position(to_object @ pose, library.poses.astype(np.float64))
-                       for pose in candidates[:count]]
+            nearest = [nearest_by_position(pose, library.poses.astype(np.float64)) for pose in tried["predicted"]]
             tried["nearest_library"] = library.poses[[index for index, _ in nearest]].astype(np.float64)
             distances += [distance for _, distance in nearest]
         for name, poses in tried.items():
-            in_object = poses if name in ("random", "nearest_library") else to_object @ poses
-            lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in in_object]
+            lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in poses]
         objects += 1
 
     def rate(outcomes: list[bool]) -> float:
