@@ -37,7 +37,9 @@ SCRATCH = {  # task of pretrain-eval -> (loss trained alone, kinds of batch it t
 ROWS = (("recognition", "unseen_colour_top1"), ("recognition", "unseen_category_top1"), ("grounding", "acc_50"),
         ("grounding", "acc_25"), ("grounding", "miou"), ("instances", "miou"), ("instances", "ap50"),
         ("grasps", "predicted_lift_rate"), ("grasps", "refined_lift_rate"), ("grasps", "random_lift_rate"),
-        ("grasps", "nearest_library_lift_rate"), ("grasps", "nearest_library_distance_cm"))
+        ("grasps", "nearest_library_lift_rate"), ("grasps", "nearest_library_distance_cm"),
+        ("grasps", "table_predicted_lift_rate"), ("grasps", "table_refined_lift_rate"),
+        ("grasps", "table_random_lift_rate"))
 
 
 def pretrained_config(source: str) -> PretrainConfig:

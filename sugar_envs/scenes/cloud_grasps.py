@@ -31,7 +31,12 @@ from sugar_envs.scenes.grasps import (
     PALM_EXTENTS,
     PALM_Z,
     PANDA_MAX_OPENING,
+    hand_lowest_z,
 )
+
+FLOOR_SLACK = 0.001
+"""Metres beyond ``margin`` above the floor that ``_clearing_depth`` aims for (the closing-axis centring can tilt
+the hand's lowest corner by a little)."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,9 @@ class CloudRefineConfig:
     """Score lost per metre shifted across the pads."""
     depth_weight: float = 2.0
     """Score lost per metre shifted along the approach."""
+    floor_z: float | None = None
+    """Where set, the z (m, the cloud's frame) of a support the hand must stay ``margin`` above, every corner of
+    its boxes (the table top where the cloud has had its table removed); None: no support."""
 
     def __post_init__(self) -> None:
         for name in ("yaw_degrees", "lateral_offsets", "depth_offsets"):
@@ -83,6 +91,8 @@ class CloudRefineConfig:
         for name in ("contact_weight", "centroid_weight", "yaw_weight", "lateral_weight", "depth_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.floor_z is not None and not np.isfinite(self.floor_z):
+            raise ValueError(f"floor_z must be a finite number or None, got {self.floor_z!r}")
 
 
 def cloud_normals(xyz: np.ndarray, neighbours: int = 16) -> np.ndarray:
@@ -101,10 +111,21 @@ def _turn(pose: np.ndarray, yaw: float) -> np.ndarray:
     return pose @ turn
 
 
+def _clearing_depth(pose: np.ndarray, config: CloudRefineConfig) -> tuple[float, ...]:
+    """With a floor, the shift along the approach that lifts ``pose``'s hand (pointing down) ``FLOOR_SLACK`` clear
+    of ``margin`` above it, where it reaches lower: a flat object's grasp can be shallower than the depth grid."""
+    if config.floor_z is None or pose[2, 2] >= 0:
+        return ()
+    lowest = hand_lowest_z(pose, [PANDA_MAX_OPENING], 0.0)[0]
+    needed = config.floor_z + config.margin + FLOOR_SLACK - lowest
+    return (float(needed / pose[2, 2]),) if needed > 0 else ()
+
+
 def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
                     config: CloudRefineConfig = CloudRefineConfig()) -> tuple[np.ndarray | None, float]:
     """The best-scoring candidate near ``pose`` (4x4 TCP pose, the cloud's frame) and its score; (None, -inf) when
-    no candidate holds ``min_points`` points between the pads with no point in the grown hand boxes."""
+    no candidate holds ``min_points`` points between the pads with no point in the grown hand boxes (and, with
+    ``floor_z``, every box above the floor)."""
     xyz, pose = np.asarray(xyz, dtype=np.float64), np.asarray(pose, dtype=np.float64)
     half, m = PANDA_MAX_OPENING / 2, config.margin
     centroid = xyz.mean(axis=0)
@@ -112,7 +133,7 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
     for yaw in np.radians(config.yaw_degrees):
         turned = _turn(pose, yaw)
         base = (xyz - turned[:3, 3]) @ turned[:3, :3]  # the cloud in the turned TCP frame
-        for dz in config.depth_offsets:
+        for dz in (*config.depth_offsets, *_clearing_depth(turned, config)):
             for dx in config.lateral_offsets:
                 x, y, z = (base - (dx, 0.0, dz)).T
                 pads = (np.abs(x) < FINGER_WIDTH / 2) & (z > config.contact_z[0]) & (z < config.contact_z[1])
@@ -132,6 +153,9 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
                     continue
                 candidate = turned.copy()
                 candidate[:3, 3] = turned[:3, 3] + turned[:3, :3] @ np.array([dx, centre, dz])
+                if config.floor_z is not None and hand_lowest_z(candidate, [PANDA_MAX_OPENING], 0.0)[0] <= (
+                        config.floor_z + m):
+                    continue
                 axis = candidate[:3, 1]
                 side_a = between & (y < low - centre + config.contact_band)
                 side_b = between & (y > high - centre - config.contact_band)
@@ -146,14 +170,18 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
     return best, best_score
 
 
-def refine_grasps(poses: np.ndarray, xyz: np.ndarray, count: int,
-                  config: CloudRefineConfig = CloudRefineConfig()) -> np.ndarray:
+def refine_grasps(poses: np.ndarray, xyz: np.ndarray, count: int, config: CloudRefineConfig = CloudRefineConfig(),
+                  normals: np.ndarray | None = None) -> np.ndarray:
     """(count, 4, 4): the refinements of ``poses`` (P, 4, 4, best first, e.g. by the model's logit), highest score
-    first; where fewer than ``count`` refine, the unrefined poses follow in their order."""
+    first; where fewer than ``count`` refine, the unrefined poses follow in their order. ``normals``: the cloud's
+    ``cloud_normals`` with ``config.neighbours`` where already computed."""
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not 1 <= count <= len(poses):
         raise ValueError(f"poses must be (P, 4, 4) with 1 <= count <= P, got {poses.shape} and count {count}")
-    normals = cloud_normals(xyz, config.neighbours)
+    if normals is None:
+        normals = cloud_normals(xyz, config.neighbours)
+    elif np.shape(normals) != np.shape(xyz):
+        raise ValueError(f"normals must be shaped as xyz {np.shape(xyz)}, got {np.shape(normals)}")
     results = [refine_on_cloud(pose, xyz, normals, config) for pose in poses]
     refined = sorted((k for k, (pose, _) in enumerate(results) if pose is not None), key=lambda k: -results[k][1])
     chosen = [results[k][0] for k in refined] + [poses[k] for k in range(len(poses)) if results[k][0] is None]

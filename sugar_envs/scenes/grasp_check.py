@@ -50,9 +50,10 @@ from pathlib import Path
 import numpy as np
 import sapien  # the package's __init__ configured Vulkan before this (unused here anyway: PhysX only)
 
+from sugar_envs.fusion import TABLE_TOP_Z
 from sugar_envs.scenes.catalogue import CatalogueObject
-from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, GraspSet
-from sugar_envs.scenes.simulate import add_object_collision, configure_physics
+from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, GraspSet, hand_lowest_z
+from sugar_envs.scenes.simulate import add_object_collision, configure_physics, table_builder
 
 TCP_IN_HAND = 0.1034
 """z (m) of the TCP in the ``panda_hand`` link frame (``panda_hand_tcp_joint``); the axes are the same."""
@@ -156,7 +157,7 @@ def _hand_builder(finger_friction: float):
     return builder
 
 
-def _object_body(scene: sapien.Scene, obj: CatalogueObject, config: LiftCheckConfig):
+def _object_body(scene: sapien.Scene, obj: CatalogueObject, config: LiftCheckConfig, pose: np.ndarray):
     builder = scene.create_actor_builder()
     add_object_collision(builder, obj)
     material = sapien.physx.PhysxMaterial(static_friction=config.object_friction,
@@ -164,11 +165,9 @@ def _object_body(scene: sapien.Scene, obj: CatalogueObject, config: LiftCheckCon
     for record in builder.collision_records:
         record.material = material
         record.density = config.object_density
-    builder.initial_pose = sapien.Pose()
+    builder.initial_pose = sapien.Pose(np.asarray(pose, dtype=np.float32))
     entity = builder.build(name="object")
-    body = entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
-    body.disable_gravity = True  # until the fingers have closed
-    return entity, body
+    return entity, entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
 
 
 def _build_hand(scene: sapien.Scene, tcp_pose: np.ndarray, width: float, config: LiftCheckConfig):
@@ -184,7 +183,7 @@ def _build_hand(scene: sapien.Scene, tcp_pose: np.ndarray, width: float, config:
         joints[name].set_drive_properties(config.hand_stiffness, config.hand_damping)
         joints[name].set_drive_target(0.0)
         joints[name].set_friction(0.0)
-    opening = min(width / 2 + config.open_margin, PANDA_MAX_OPENING / 2)
+    opening = _finger_opening(width, config)
     for name in FINGER_JOINTS:
         # a velocity drive: close at close_speed while free, squeeze with finger_force once blocked
         joints[name].set_drive_properties(0.0, 10 * config.finger_force / config.close_speed, config.finger_force)
@@ -197,6 +196,11 @@ def _build_hand(scene: sapien.Scene, tcp_pose: np.ndarray, width: float, config:
             qpos[index] = opening
     hand.set_qpos(qpos)
     return hand, joints
+
+
+def _finger_opening(width: float, config: LiftCheckConfig) -> float:
+    """Each finger's starting slide (m): ``open_margin`` outside its contact, at most fully open."""
+    return min(width / 2 + config.open_margin, PANDA_MAX_OPENING / 2)
 
 
 def _translation(x: float, y: float, z: float) -> np.ndarray:
@@ -240,6 +244,9 @@ class LiftOutcome:
     degrees of the closing axis."""
     lifted: bool
     """The success criterion (``min_lift_fraction``, both fingers squeezing)."""
+    clear_of_table: bool = True
+    """False where the open hand's boxes reach into the table (a trial on the table only): not simulated, the
+    other fields are 0."""
 
 
 def _opening(hand) -> float:
@@ -248,12 +255,25 @@ def _opening(hand) -> float:
 
 
 def lift_trial(obj: CatalogueObject, tcp_pose: np.ndarray, width: float,
-               config: LiftCheckConfig = LiftCheckConfig()) -> LiftOutcome:
-    """Simulate one grasp (4x4 TCP pose in the object frame, contact distance ``width`` m) in a fresh scene."""
+               config: LiftCheckConfig = LiftCheckConfig(), resting_pose: np.ndarray | None = None) -> LiftOutcome:
+    """Simulate one grasp (4x4 TCP pose, contact distance ``width`` m) in a fresh scene.
+
+    Without ``resting_pose`` the object floats at the identity pose, ``tcp_pose`` is in the object frame and
+    gravity starts once the fingers have closed. With ``resting_pose`` (4x4, the object's world pose on the
+    benchmark's table, as a scene sample stores it) the trial is in the world frame: the table's collision box
+    (top at ``TABLE_TOP_Z``) holds the object up, gravity acts from the start, and a grasp whose open hand boxes
+    reach below the table top fails unsimulated (``clear_of_table`` False), as a planner would never execute it."""
+    on_table = resting_pose is not None
+    opening = 2 * _finger_opening(width, config)
+    if on_table and hand_lowest_z(tcp_pose, [opening], clearance=0.0)[0] <= TABLE_TOP_Z:
+        return LiftOutcome(0.0, 0.0, 0.0, 0.0, 0, False, clear_of_table=False)
     configure_physics()  # the same PhysX settings whatever ran before in this process
     scene = sapien.Scene([sapien.physx.PhysxCpuSystem()])
     scene.set_timestep(config.timestep)
-    _, body = _object_body(scene, obj, config)
+    if on_table:
+        table_builder(scene, visual=False).build_static(name="table")
+    _, body = _object_body(scene, obj, config, resting_pose if on_table else np.eye(4))
+    body.disable_gravity = not on_table  # floating: until the fingers have closed
     hand, joints = _build_hand(scene, tcp_pose, width, config)
     body.set_solver_position_iterations(config.solver_iterations)
     hand.set_solver_position_iterations(config.solver_iterations)

@@ -205,6 +205,13 @@ def _box_corners(poses: np.ndarray, widths: np.ndarray, clearance: float) -> np.
     return np.einsum("gij,gbkj->gbki", poses[:, :3, :3], local) + poses[:, None, None, :3, 3]
 
 
+def hand_lowest_z(poses: np.ndarray, widths: np.ndarray, clearance: float = DEFAULT_CLEARANCE) -> np.ndarray:
+    """(G,) the lowest z of the hand boxes (every corner) of each grasp opened to ``widths``, in the poses' frame:
+    the table test of a world-frame grasp."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    return _box_corners(poses, np.asarray(widths, dtype=np.float64).reshape(-1), clearance)[..., 2].min(axis=(1, 2))
+
+
 def gripper_outline(pose: np.ndarray, width: float, clearance: float = DEFAULT_CLEARANCE) -> np.ndarray:
     """(7, 3) polyline of a "U" with a stem drawing the grasp in ``pose``'s frame: -y fingertip, -y finger base,
     palm centre, back of the palm, palm centre again, +y finger base, +y fingertip (along the fingers' inner
@@ -562,8 +569,7 @@ def collision_free_in_scene(grasps_world: GraspSet, scene_meshes: Sequence[trime
     solid, any other its surface: splitting meshes into parts costs more than it finds here)."""
     poses = grasps_world.poses.astype(np.float64)
     widths = grasps_world.widths.astype(np.float64)
-    corners = _box_corners(poses, widths, clearance)
-    free = corners[..., 2].min(axis=(1, 2)) > table_z + table_clearance
+    free = hand_lowest_z(poses, widths, clearance) > table_z + table_clearance
     if not free.any() or not scene_meshes:
         return free
     # no vectorised pre-test here: against a whole scene's vertices it cost more than the exact FCL checks it

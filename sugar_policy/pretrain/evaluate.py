@@ -32,6 +32,7 @@ for a model with the place head, and ``meta``.
 
 from __future__ import annotations
 
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -237,51 +238,85 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
                      device) -> dict:
     """Lift rates, on held-out single objects, of the predicted grasps, of the same refined on the cloud, of random
     antipodal library grasps, of the library grasps nearest to the predicted ones, and of top-down grasps at the
-    cloud's centroid unrefined and refined (model-free controls)."""
+    cloud's centroid unrefined and refined (model-free controls): floating (the ``lift_trial`` default) and, as
+    ``table_*``, on the table the object rests on in its sample (refined above the table; the random ones drawn
+    among the library grasps clear of it, the pool the training labels come from; only on the objects with at
+    least ``grasps_per_object`` such grasps, so every table row has the same objects and trials)."""
+    from sugar_envs.fusion import TABLE_TOP_Z
     from sugar_envs.scenes.catalogue import load_catalogue
-    from sugar_envs.scenes.cloud_grasps import refine_grasps, topdown_centroid_grasps
+    from sugar_envs.scenes.cloud_grasps import (
+        CloudRefineConfig,
+        cloud_normals,
+        refine_grasps,
+        topdown_centroid_grasps,
+    )
     from sugar_envs.scenes.generate import library_seed, object_mesh, pose_matrix
     from sugar_envs.scenes.grasp_check import lift_trial
-    from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, grasp_library
+    from sugar_envs.scenes.grasps import PANDA_MAX_OPENING, collision_free_in_scene, grasp_library
 
     catalogue = load_catalogue(single.info["options"]["catalogue"]).by_key()
     library_size = int(single.info["options"]["grasp_library_size"])
     rng = np.random.default_rng(VALIDATION_SEED)
     yaw_rng = np.random.default_rng(VALIDATION_SEED + 1)  # its own stream: the random library picks stay as they were
-    lifts: dict[str, list[bool]] = {"predicted": [], "refined": [], "random": [], "nearest_library": [],
-                                    "topdown_centroid": [], "topdown_centroid_refined": []}
-    distances, objects = [], 0
+    table_rng = np.random.default_rng(VALIDATION_SEED + 2)  # and the floating rows stay as they were
+    above_table = CloudRefineConfig(floor_z=TABLE_TOP_Z)
+    lifts: dict[str, list[bool]] = defaultdict(list)
+    clear: list[bool] = []
+    distances, objects, table_objects = [], 0, 0
     count = config.grasps_per_object
     for i in tqdm(range(min(config.grasp_objects, len(single))), desc="grasp lift tests", unit="object"):
         sample = single.sample(i)
         described = sample["objects"][0]
         obj = catalogue[described["key"]]
-        to_object = np.linalg.inv(pose_matrix(described["pose"]))
+        resting = pose_matrix(described["pose"])
+        to_object = np.linalg.inv(resting)
         xyz = sample["points"][:, :3].astype(np.float64)
         with torch.no_grad():
             candidates = predicted_grasps(model, sample, grouping, config.grasp_candidates, device)
         library = grasp_library(obj.key, object_mesh(obj), library_size, library_seed(obj.key))
         picks = rng.choice(len(library), size=min(count, len(library)), replace=False) if len(library) else []
         topdown = topdown_centroid_grasps(xyz, yaw_rng.uniform(0, np.pi, size=count))
-        tried = {"predicted": to_object @ candidates[:count],  # every kind in the object's frame
-                 "refined": to_object @ refine_grasps(candidates, xyz, count),
-                 "topdown_centroid": to_object @ topdown,
-                 "topdown_centroid_refined": to_object @ refine_grasps(topdown, xyz, count),
-                 "random": library.poses[picks].astype(np.float64)}
+        on_table = library.transformed(resting)
+        feasible = np.flatnonzero(collision_free_in_scene(on_table, [], table_z=TABLE_TOP_Z))
+        normals = cloud_normals(xyz)
+        world = {"predicted": candidates[:count],  # the world frame of the sample, as the model sees it
+                 "refined": refine_grasps(candidates, xyz, count, normals=normals),
+                 "topdown_centroid": topdown,
+                 "topdown_centroid_refined": refine_grasps(topdown, xyz, count, normals=normals)}
+        floating = {name: to_object @ poses for name, poses in world.items()}  # every kind in the object's frame
+        floating["random"] = library.poses[picks].astype(np.float64)
         if len(library):
-            nearest = [nearest_by_position(pose, library.poses.astype(np.float64)) for pose in tried["predicted"]]
-            tried["nearest_library"] = library.poses[[index for index, _ in nearest]].astype(np.float64)
+            nearest = [nearest_by_position(pose, library.poses.astype(np.float64)) for pose in floating["predicted"]]
+            floating["nearest_library"] = library.poses[[index for index, _ in nearest]].astype(np.float64)
             distances += [distance for _, distance in nearest]
-        for name, poses in tried.items():
+        for name, poses in floating.items():
             lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in poses]
         objects += 1
+        if len(feasible) < count:  # every table row on the same objects, each with count trials
+            continue
+        table = {"predicted": world["predicted"],
+                 "refined": refine_grasps(candidates, xyz, count, above_table, normals),
+                 "random": on_table.poses[table_rng.choice(feasible, size=count, replace=False)].astype(np.float64),
+                 "topdown_centroid": topdown,
+                 "topdown_centroid_refined": refine_grasps(topdown, xyz, count, above_table, normals)}
+        for name, poses in table.items():
+            outcomes = [lift_trial(obj, pose, PANDA_MAX_OPENING, resting_pose=resting) for pose in poses]
+            lifts[f"table_{name}"] += [outcome.lifted for outcome in outcomes]
+            if name == "predicted":
+                clear += [outcome.clear_of_table for outcome in outcomes]
+        table_objects += 1
 
     def rate(outcomes: list[bool]) -> float:
         return float(np.mean(outcomes)) if outcomes else float("nan")
 
-    return {**{f"{name}_lift_rate": rate(outcomes) for name, outcomes in lifts.items()},
+    names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined")
+    table_names = [f"table_{name}" for name in ("predicted", "refined", "random", "topdown_centroid",
+                                                "topdown_centroid_refined")]
+    return {**{f"{name}_lift_rate": rate(lifts[name]) for name in (*names, *table_names)},
+            "table_predicted_clear_rate": rate(clear),
             "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
-            "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"])}
+            "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"]),
+            "table_objects": table_objects, "table_trials": len(lifts["table_predicted"])}
 
 
 def format_report(report: dict) -> str:

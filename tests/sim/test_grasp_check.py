@@ -7,7 +7,7 @@ import pytest
 
 from sugar_envs.scenes.catalogue import collision_mesh, extents, load_catalogue
 from sugar_envs.scenes.grasp_check import LiftCheckConfig, lift_test, lift_trial, verify_library
-from sugar_envs.scenes.grasps import GraspSet, sample_antipodal_grasps
+from sugar_envs.scenes.grasps import GraspSet, collision_free_in_scene, hand_lowest_z, sample_antipodal_grasps
 
 pytestmark = pytest.mark.sim
 
@@ -76,6 +76,38 @@ def test_grasps_moved_sideways_off_the_object_fail(key, objects, grasps):
     poses[:, :3, 3] += reach * away[:, None] * poses[:, :3, 0]
     result = lift_test(objects[key], GraspSet(poses, selected.widths, selected.contacts))
     assert not result.any(), result
+
+
+def resting_on_table(obj, yaw: float, xy=(0.05, -0.1)) -> np.ndarray:
+    """A world pose with ``obj``'s lowest point on the table top (z = 0), turned by ``yaw`` about z."""
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    pose[:3, 3] = (*xy, -collision_mesh(obj).bounds[0][2])
+    return pose
+
+
+def test_on_the_table_a_clear_grasp_lifts_air_lifts_nothing_and_one_into_the_table_is_not_tried(objects, grasps):
+    """The table variant runs in the world frame: a library grasp clear of the table lifts the cube off it; the
+    same grasp 5 cm above the cube closes on air and the table holds the cube where it lay (floating, it would
+    fall); a grasp from below reaches into the table and is failed without simulating."""
+    obj, library = objects[CUBE], grasps[CUBE]
+    resting = resting_on_table(obj, yaw=0.4)
+    world = library.transformed(resting)
+    clear = np.flatnonzero(collision_free_in_scene(world, [], table_z=0.0))
+    lowest = hand_lowest_z(world.poses, world.widths)
+    assert len(clear) and (lowest <= 0).any()
+    grasp = world.poses[clear[0]].astype(np.float64)
+    outcome = lift_trial(obj, grasp, float(world.widths[clear[0]]), resting_pose=resting)
+    assert outcome.clear_of_table and outcome.lifted
+    assert outcome.object_rise == pytest.approx(outcome.hand_rise, abs=5e-3)
+    above = grasp.copy()
+    above[2, 3] += 0.05
+    on_air = lift_trial(obj, above, float(world.widths[clear[0]]), resting_pose=resting)
+    assert on_air.clear_of_table and not on_air.lifted
+    assert abs(on_air.object_rise) < 2e-3 and on_air.final_opening < 1e-3
+    into = int(np.argmin(lowest))
+    failed = lift_trial(obj, world.poses[into].astype(np.float64), float(world.widths[into]), resting_pose=resting)
+    assert not failed.clear_of_table and not failed.lifted
 
 
 def test_verify_library_counts_and_is_deterministic(objects, grasps, lifted):

@@ -1,6 +1,6 @@
 """``pretrain-eval``'s grasp test in the simulator: the shipped checkpoint's predicted grasps, the same refined on
 the cloud, random library grasps, the library grasps nearest to the predicted ones and two top-down controls, each
-tried in a close-and-lift on generated single objects."""
+tried in a close-and-lift on generated single objects, floating and on the table."""
 
 import numpy as np
 import pytest
@@ -42,3 +42,8 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
         assert 0 <= rates[name] <= 1
     assert rates["random_lift_rate"] > 0  # most antipodal library grasps lift (0.82 on the default held-out split)
     assert 0 <= rates["nearest_library_distance_cm"] < 20
+    # on the table: the objects with enough library grasps clear of it, each row with the same trials
+    assert 1 <= rates["table_objects"] <= 2 and rates["table_trials"] == 3 * rates["table_objects"]
+    for name in ("predicted", "refined", "random", "topdown_centroid", "topdown_centroid_refined"):
+        assert 0 <= rates[f"table_{name}_lift_rate"] <= 1
+    assert rates["table_random_lift_rate"] > 0 and 0 <= rates["table_predicted_clear_rate"] <= 1

@@ -3,6 +3,7 @@ top-down control."""
 
 import numpy as np
 import pytest
+import trimesh
 
 from sugar_envs.scenes.cloud_grasps import (
     CloudRefineConfig,
@@ -11,7 +12,7 @@ from sugar_envs.scenes.cloud_grasps import (
     refine_on_cloud,
     topdown_centroid_grasps,
 )
-from sugar_envs.scenes.grasps import FINGER_Z, PANDA_MAX_OPENING, _points_in_hand
+from sugar_envs.scenes.grasps import FINGER_Z, PANDA_MAX_OPENING, _points_in_hand, hand_boxes
 
 
 def box_surface(extents, count=4000, seed=0) -> np.ndarray:
@@ -97,6 +98,29 @@ def test_refined_grasps_come_first_best_score_first_then_the_rest_in_order():
     assert len(refine_grasps(poses, cloud, 1)) == 1
 
 
+def test_a_floor_keeps_the_hand_above_it():
+    """A flat box lying on a floor at z = 0 (the cloud without the floor, as a single-object sample is): a top-down
+    grasp 2 cm below its top puts the fingertips into the floor; with ``floor_z`` the refinement moves them out,
+    checked on the corners of ``hand_boxes``; a floor above the object leaves nothing."""
+    cloud = box_surface((0.05, 0.03, 0.02)) + (0.0, 0.0, 0.01)
+    normals = cloud_normals(cloud)
+    start = topdown_centroid_grasps(cloud, np.array([0.3]), depth=0.02)[0]
+
+    def lowest(pose):
+        return min(trimesh.creation.box(extents=extents, transform=pose @ placed).vertices[:, 2].min()
+                   for extents, placed in hand_boxes(PANDA_MAX_OPENING, 0.0))
+
+    assert lowest(start) < 0
+    config = CloudRefineConfig(floor_z=0.0)
+    pose, _ = refine_on_cloud(start, cloud, normals, config)
+    assert pose is not None and lowest(pose) > config.margin
+    assert not _points_in_hand(cloud, pose[None], np.array([PANDA_MAX_OPENING]), 0.0)[0]
+    free, _ = refine_on_cloud(start, cloud, normals)
+    assert free is not None and lowest(free) < config.margin  # without the floor the best pose is too close
+    assert refine_on_cloud(start, cloud, normals, CloudRefineConfig(floor_z=0.05))[0] is None
+    assert np.allclose(refine_grasps(start[None], cloud, 1, config, normals)[0], pose)
+
+
 def test_bad_input_is_refused():
     cloud = box_surface((0.04, 0.03, 0.06))
     with pytest.raises(ValueError, match="count"):
@@ -109,3 +133,7 @@ def test_bad_input_is_refused():
         CloudRefineConfig(yaw_degrees=())
     with pytest.raises(ValueError, match="xyz"):
         cloud_normals(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="floor_z"):
+        CloudRefineConfig(floor_z=float("nan"))
+    with pytest.raises(ValueError, match="normals"):
+        refine_grasps(topdown_centroid_grasps(cloud, np.zeros(2)), cloud, 1, normals=np.zeros((3, 3)))

@@ -17,6 +17,7 @@ from sugar_envs.scenes.grasps import (
     grasp_library,
     gripper_outline,
     hand_boxes,
+    hand_lowest_z,
     label_points,
     library_path,
     sample_antipodal_grasps,
@@ -226,6 +227,22 @@ def test_hand_boxes_put_the_fingers_outside_the_contacts_and_the_palm_behind():
     local = (outline - pose[:3, 3]) @ pose[:3, :3]
     np.testing.assert_allclose(local[[0, -1], 1], [-(width / 2 + DEFAULT_CLEARANCE), width / 2 + DEFAULT_CLEARANCE])
     np.testing.assert_allclose(local[:, 0], 0, atol=1e-12)
+
+
+def test_lowest_hand_point_is_the_lowest_box_corner():
+    """Against the corners of ``hand_boxes`` (trimesh boxes placed by the grasp pose), grasp by grasp."""
+    rng = np.random.default_rng(3)
+    poses = np.stack([trimesh.transformations.random_rotation_matrix(rng.random(3)) for _ in range(5)])
+    poses[:, :3, 3] = rng.uniform(-0.1, 0.1, size=(5, 3))
+    widths = rng.uniform(0.0, 0.07, size=5)
+    lowest = hand_lowest_z(poses, widths)
+    assert lowest.shape == (5,)
+    for pose, width, value in zip(poses, widths, lowest, strict=True):
+        corners = np.concatenate([trimesh.creation.box(extents=extents, transform=pose @ placed).vertices
+                                  for extents, placed in hand_boxes(float(width))])
+        assert value == pytest.approx(corners[:, 2].min(), abs=1e-12)
+    down = np.eye(4)  # approach +z: the palm is below the TCP, at PALM_Z's back
+    assert hand_lowest_z(down, [0.04], 0.0)[0] == pytest.approx(grasps.PALM_Z[0])
 
 
 def test_grasp_set_transforms_subsets_and_concatenates():
