@@ -320,9 +320,11 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
 
 
 def format_report(report: dict) -> str:
-    lines = [f"{'task':<12} {'metric':<36} {'value':>8}"]
-    for task in ("recognition", "grounding", "instances", "grasps", "places"):
-        for name, value in report.get(task, {}).items():
+    tasks = [task for task in ("recognition", "grounding", "instances", "grasps", "places") if task in report]
+    width = max([len("metric"), *(len(name) for task in tasks for name in report[task])])
+    lines = [f"{'task':<12} {'metric':<{width}} {'value':>8}"]
+    for task in tasks:
+        for name, value in report[task].items():
             text = f"{value:8.3f}" if isinstance(value, float) else f"{value:>8}"
-            lines.append(f"{task:<12} {name:<36} {text}")
+            lines.append(f"{task:<12} {name:<{width}} {text}")
     return "\n".join(lines)

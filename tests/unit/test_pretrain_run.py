@@ -19,7 +19,7 @@ from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
 from sugar_policy.pretrain.batch import SamplePrepConfig
-from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained, target_group
+from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained, format_report, target_group
 from sugar_policy.pretrain.masks import mask_iou, mask_iou_rows
 from sugar_policy.pretrain.metrics import average_precision, picked_object_hits
 from sugar_policy.pretrain.objective import PretrainLossConfig
@@ -153,6 +153,9 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
         grounding["acc_50"] * grounding["expressions"])
     assert saved["recognition"]["chance_top1"] == pytest.approx(1 / saved["meta"]["categories"])
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
+    lines = format_report(report).splitlines()
+    names = [name for task in ("recognition", "grounding", "instances", "grasps") for name in saved[task]]
+    assert len(lines) == 1 + len(names) and len({len(line) for line in lines}) == 1  # one column, every name fits
 
 
 def test_pretrain_eval_on_the_validation_split_reports_seen_objects(run, corpus, tmp_path):
