@@ -111,12 +111,12 @@ def _turn(pose: np.ndarray, yaw: float) -> np.ndarray:
     return pose @ turn
 
 
-def _clearing_depth(pose: np.ndarray, config: CloudRefineConfig) -> tuple[float, ...]:
-    """With a floor, the shift along the approach that lifts ``pose``'s hand (pointing down) ``FLOOR_SLACK`` clear
-    of ``margin`` above it, where it reaches lower: a flat object's grasp can be shallower than the depth grid."""
+def _clearing_depth(pose: np.ndarray, lowest: float, config: CloudRefineConfig) -> tuple[float, ...]:
+    """With a floor, the shift along the approach that lifts ``pose``'s hand (pointing down; its lowest corner at
+    z ``lowest``) ``FLOOR_SLACK`` clear of ``margin`` above it, where it reaches lower: a flat object's grasp can be
+    shallower than the depth grid."""
     if config.floor_z is None or pose[2, 2] >= 0:
         return ()
-    lowest = hand_lowest_z(pose, [PANDA_MAX_OPENING], 0.0)[0]
     needed = config.floor_z + config.margin + FLOOR_SLACK - lowest
     return (float(needed / pose[2, 2]),) if needed > 0 else ()
 
@@ -133,7 +133,9 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
     for yaw in np.radians(config.yaw_degrees):
         turned = _turn(pose, yaw)
         base = (xyz - turned[:3, 3]) @ turned[:3, :3]  # the cloud in the turned TCP frame
-        for dz in (*config.depth_offsets, *_clearing_depth(turned, config)):
+        # the hand's lowest corner; a shift s in the TCP frame moves it by (R s)_z
+        lowest = hand_lowest_z(turned, [PANDA_MAX_OPENING], 0.0)[0] if config.floor_z is not None else None
+        for dz in (*config.depth_offsets, *_clearing_depth(turned, lowest, config)):
             for dx in config.lateral_offsets:
                 x, y, z = (base - (dx, 0.0, dz)).T
                 pads = (np.abs(x) < FINGER_WIDTH / 2) & (z > config.contact_z[0]) & (z < config.contact_z[1])
@@ -151,11 +153,11 @@ def refine_on_cloud(pose: np.ndarray, xyz: np.ndarray, normals: np.ndarray,
                         & (z > PALM_Z[0]) & (z < PALM_Z[1] + m))
                 if fingers.any() or palm.any():
                     continue
-                candidate = turned.copy()
-                candidate[:3, 3] = turned[:3, 3] + turned[:3, :3] @ np.array([dx, centre, dz])
-                if config.floor_z is not None and hand_lowest_z(candidate, [PANDA_MAX_OPENING], 0.0)[0] <= (
-                        config.floor_z + m):
+                shift = turned[:3, :3] @ np.array([dx, centre, dz])
+                if lowest is not None and lowest + shift[2] <= config.floor_z + m:
                     continue
+                candidate = turned.copy()
+                candidate[:3, 3] = turned[:3, 3] + shift
                 axis = candidate[:3, 1]
                 side_a = between & (y < low - centre + config.contact_band)
                 side_b = between & (y > high - centre - config.contact_band)
