@@ -111,10 +111,10 @@ def _turn(pose: np.ndarray, yaw: float) -> np.ndarray:
     return pose @ turn
 
 
-def _clearing_depth(pose: np.ndarray, lowest: float, config: CloudRefineConfig) -> tuple[float, ...]:
+def _clearing_depth(pose: np.ndarray, lowest: float | None, config: CloudRefineConfig) -> tuple[float, ...]:
     """With a floor, the shift along the approach that lifts ``pose``'s hand (pointing down; its lowest corner at
-    z ``lowest``) ``FLOOR_SLACK`` clear of ``margin`` above it, where it reaches lower: a flat object's grasp can be
-    shallower than the depth grid."""
+    z ``lowest``, None without a floor) ``FLOOR_SLACK`` clear of ``margin`` above it, where it reaches lower: a flat
+    object's grasp can be shallower than the depth grid."""
     if config.floor_z is None or pose[2, 2] >= 0:
         return ()
     needed = config.floor_z + config.margin + FLOOR_SLACK - lowest
