@@ -23,7 +23,7 @@ from sugar_envs.files import write_json_atomic
 from sugar_envs.scenes.expressions import PLACE_KINDS
 from sugar_policy.bc.train import check_resumable
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
-from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayout
+from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayout, under_prefix
 from sugar_policy.pretrain.batch import SamplePrepConfig
 from sugar_policy.pretrain.data import (
     CorpusArrays,
@@ -85,6 +85,10 @@ class PretrainConfig:
     init: str | None = None
     """Start from the weights of this pre-training run, checkpoint or shipped name instead of random ones (to go on
     pre-training with another recipe or corpus); its model and heads must be this run's. None: random."""
+    freeze: tuple[str, ...] = ()
+    """Parameter-name prefixes (``encoder.tokenizer``) kept at their initial values all through pre-training (their
+    batch-norm statistics still follow the data): a policy that loads them starts those parts as a scratch policy
+    would, while the rest of the network was trained on their outputs. Not in SUGAR; empty: train everything."""
     image_teacher: str | None = None
     """CLIP directory (transformers format) whose features ``sugar-bc image-teacher`` stored in ``single`` and
     ``multi``: cross-modal learning then also regresses them from the [img] token. None: the text teacher only."""
@@ -121,6 +125,9 @@ class PretrainConfig:
         kinds = self.place_kinds
         if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(PLACE_KINDS):
             raise ValueError(f"place_kinds must be distinct kinds of {PLACE_KINDS}, got {kinds!r}")
+        if not all(isinstance(prefix, str) and prefix and prefix.strip(".") == prefix for prefix in self.freeze):
+            raise ValueError(f"freeze must be dotted parameter-name prefixes like 'encoder.tokenizer', got "
+                             f"{self.freeze!r}")
         if value and "side" in kinds and self.prep.rotate:
             raise ValueError("side places need --prep.no-rotate: they name the robot's left, right, front and "
                              "back, which a cloud rotated about the vertical no longer has")
@@ -143,6 +150,7 @@ class PretrainConfig:
         values = dict(values)
         values["mix"] = tuple(values.get("mix", (2, 1, 1)))
         values["place_kinds"] = tuple(values.get("place_kinds", ("side",)))  # runs saved before far-side places
+        values["freeze"] = tuple(values.get("freeze", ()))
         for key, kind in (("prep", SamplePrepConfig), ("loss", PretrainLossConfig), ("heads", PretrainHeadsConfig),
                           ("text", TextConfig)):
             if isinstance(values.get(key), dict):
@@ -151,6 +159,18 @@ class PretrainConfig:
         if isinstance(values.get("trainer"), dict):
             values["trainer"] = TrainerConfig.from_dict(values["trainer"])
         return cls(**values)
+
+
+def freeze_parameters(model: torch.nn.Module, prefixes: tuple[str, ...]) -> None:
+    """Stop the gradient of every parameter under ``prefixes``; ValueError for a prefix that names none (a typo
+    would freeze nothing)."""
+    named = dict(model.named_parameters())
+    unmatched = [prefix for prefix in prefixes if not any(under_prefix(name, (prefix,)) for name in named)]
+    if unmatched:
+        raise ValueError(f"freeze {unmatched} match no parameter of the model (names look like {next(iter(named))!r})")
+    for name, parameter in named.items():
+        if under_prefix(name, prefixes):
+            parameter.requires_grad_(False)
 
 
 def model_config_of(config: PretrainConfig, text_dim: int) -> ModelConfig:
@@ -260,6 +280,8 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
                            places_per_scene=config.places_per_scene, place_kinds=config.place_kinds)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
+    if config.freeze:  # a prefix that names nothing is an error before the run directory is written
+        freeze_parameters(SugarPretrainModel(model_config, config.heads), config.freeze)
     # a resumed run starts from its own checkpoint (its config, init included, was checked to be the saved one)
     start = initial_weights(config.init, model_config, config.heads) if config.init and not resume else None
     if rank == 0:
@@ -276,6 +298,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
         model = SugarPretrainModel(model_config, config.heads)
         if start is not None:
             model.load_state_dict(start)
+        freeze_parameters(model, config.freeze)
         return dataset, model
 
     def save(model: SugarPretrainModel, directory: Path, step: int) -> None:

@@ -283,6 +283,23 @@ def test_a_run_from_another_runs_weights_with_the_choice_loss(corpus, run, tmp_p
     assert not (tmp_path / "other").exists()
 
 
+def test_a_frozen_patch_embedding_keeps_its_starting_weights(corpus, run, tmp_path):
+    out = tmp_path / "frozen"
+    pretrain(replace(config_for(corpus, out, steps=2), init=str(run), freeze=("encoder.tokenizer",)))
+    source = load_file(str(RunLayout(run).latest() / "model.safetensors"))
+    frozen = load_file(str(RunLayout(out).latest() / "model.safetensors"))
+    weights = {name for name, _ in load_pretrained_model(run).named_parameters()} & source.keys()  # no BN stats
+    tokenizer = {name for name in weights if name.startswith("encoder.tokenizer.")}
+    assert len(tokenizer) == 13 and all(torch.equal(frozen[k], source[k]) for k in tokenizer)
+    assert max(float((frozen[k] - source[k]).abs().max()) for k in weights - tokenizer) > 0
+    assert json.loads((out / "config.json").read_text())["pretrain"]["freeze"] == ["encoder.tokenizer"]
+    with pytest.raises(ValueError, match=r"freeze \['encoder.tokeniser'\] match no parameter"):
+        pretrain(replace(config_for(corpus, tmp_path / "typo"), freeze=("encoder.tokeniser",)))
+    assert not (tmp_path / "typo").exists()
+    with pytest.raises(ValueError, match="dotted parameter-name prefixes"):
+        replace(config_for(corpus, tmp_path / "bad"), freeze=("encoder.",))
+
+
 def test_shipping_a_run_writes_fp16_weights_with_their_hash_and_provenance(run, corpus, tmp_path):
     import importlib.util
     from pathlib import Path
