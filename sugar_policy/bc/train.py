@@ -22,7 +22,13 @@ from sugar_policy.bc.dataset import KeystepDataset
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
 from sugar_policy.model.policy import SugarPolicy, policy_loss
-from sugar_policy.model.pretrained import RunLayout, load_matching_parameters, under_prefix, weight_names
+from sugar_policy.model.pretrained import (
+    RunLayout,
+    are_dotted_prefixes,
+    load_matching_parameters,
+    unmatched_prefixes,
+    weight_names,
+)
 from sugar_policy.model.text import build_text_encoder
 from sugar_policy.strict import reject_unknown_keys
 from sugar_policy.trainer import Trainer, TrainerConfig, init_distributed
@@ -107,7 +113,7 @@ class TrainConfig:
             raise ValueError(f"init_lr_scale must be in (0, 1], got {self.init_lr_scale}")
         if self.init_skip and self.init is None:
             raise ValueError("init_skip needs init (the pre-trained weights it leaves out parts of)")
-        if not all(isinstance(prefix, str) and prefix.strip(".") == prefix and prefix for prefix in self.init_skip):
+        if not are_dotted_prefixes(self.init_skip):
             raise ValueError(f"init_skip must be dotted parameter-name prefixes like 'decoder', got {self.init_skip!r}")
 
     def to_dict(self) -> dict:
@@ -245,7 +251,7 @@ def with_init_lr(config: TrainConfig) -> TrainConfig:
 def check_init_skip(init: str, skip: tuple[str, ...]) -> None:
     """ValueError when a prefix of ``skip`` names no tensor of the weights ``init`` (a typo would load everything)."""
     names = weight_names(init)
-    unmatched = [prefix for prefix in skip if not any(under_prefix(n, (prefix,)) for n in names)]
+    unmatched = unmatched_prefixes(names, skip)
     if unmatched:
         raise ValueError(f"init_skip {unmatched} match no tensor of {init} (names look like {names[0]!r})")
 

@@ -228,6 +228,17 @@ def under_prefix(name: str, prefixes: tuple[str, ...]) -> bool:
     return any(name == prefix or name.startswith(prefix + ".") for prefix in prefixes)
 
 
+def are_dotted_prefixes(prefixes: tuple[str, ...]) -> bool:
+    """Whether every entry is a non-empty parameter-name prefix without a leading or trailing dot."""
+    return all(isinstance(prefix, str) and prefix and prefix.strip(".") == prefix for prefix in prefixes)
+
+
+def unmatched_prefixes(names, prefixes: tuple[str, ...]) -> list[str]:
+    """The ``prefixes`` that hold none of ``names`` (``under_prefix``): a typo there would select nothing."""
+    names = list(names)
+    return [prefix for prefix in prefixes if not any(under_prefix(name, (prefix,)) for name in names)]
+
+
 def load_matching_parameters(model: torch.nn.Module, source: str | Path, skip: tuple[str, ...] = ()) -> dict:
     """Load every parameter of the weights at ``source`` (``resolve_weights_dir``) whose name and shape match
     (pre-trained weights), except those under a ``skip`` prefix and the tensors they share, which keep their fresh

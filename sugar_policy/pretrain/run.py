@@ -23,7 +23,14 @@ from sugar_envs.files import write_json_atomic
 from sugar_envs.scenes.expressions import PLACE_KINDS
 from sugar_policy.bc.train import check_resumable
 from sugar_policy.model.config import PRESETS, ModelConfig, TextConfig
-from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayout, under_prefix
+from sugar_policy.model.pretrained import (
+    PRETRAINED_FILE,
+    WEIGHTS_FILE,
+    RunLayout,
+    are_dotted_prefixes,
+    under_prefix,
+    unmatched_prefixes,
+)
 from sugar_policy.pretrain.batch import SamplePrepConfig
 from sugar_policy.pretrain.data import (
     CorpusArrays,
@@ -125,7 +132,7 @@ class PretrainConfig:
         kinds = self.place_kinds
         if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(PLACE_KINDS):
             raise ValueError(f"place_kinds must be distinct kinds of {PLACE_KINDS}, got {kinds!r}")
-        if not all(isinstance(prefix, str) and prefix and prefix.strip(".") == prefix for prefix in self.freeze):
+        if not are_dotted_prefixes(self.freeze):
             raise ValueError(f"freeze must be dotted parameter-name prefixes like 'encoder.tokenizer', got "
                              f"{self.freeze!r}")
         if value and "side" in kinds and self.prep.rotate:
@@ -165,7 +172,7 @@ def freeze_parameters(model: torch.nn.Module, prefixes: tuple[str, ...]) -> None
     """Stop the gradient of every parameter under ``prefixes``; ValueError for a prefix that names none (a typo
     would freeze nothing)."""
     named = dict(model.named_parameters())
-    unmatched = [prefix for prefix in prefixes if not any(under_prefix(name, (prefix,)) for name in named)]
+    unmatched = unmatched_prefixes(named, prefixes)
     if unmatched:
         raise ValueError(f"freeze {unmatched} match no parameter of the model (names look like {next(iter(named))!r})")
     for name, parameter in named.items():
