@@ -8,7 +8,8 @@ with the same recipe, evaluated on the same episodes; pre-trained against scratc
 
 Arms: ``scratch`` (no init) and ``pretrained`` (``--pretrained``, the shipped ``sugar-cpu``) by default; each
 ``--init [NAME=]RUN_OR_NAME`` adds one, and ``--init-skip NAME=PREFIX[,PREFIX...]`` leaves parts of its init
-fresh (``sugar-bc train --init-skip``). Every arm trains with ``--recipe`` (``multitask-cpu``) on ``--demos``
+fresh (``sugar-bc train --init-skip``); ``--side-tokenizer NAME`` gives arm ``NAME`` a second, fresh patch embedding
+(``sugar-bc train --side-tokenizer``). Every arm trains with ``--recipe`` (``multitask-cpu``) on ``--demos``
 demos per task (variation 0, from seed ``--demo-seed``), for each of ``--seeds``; an arm with an init trains at
 the recipe's ``init_lr_scale`` times its learning rate, as SUGAR does, and the run config records it. Each
 trained policy is evaluated on ``--episodes`` scenes per task from seed ``--eval-seed`` with the task's keystep
@@ -54,6 +55,7 @@ class Arm:
     name: str
     init: str | None
     skip: tuple[str, ...] = ()
+    side_tokenizer: bool = False
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,9 @@ class LeaderboardConfig:
     init_skip: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
     """Parts of an arm's init that start fresh, each ``NAME=PREFIX[,PREFIX...]``: arm ``NAME`` loads its init
     without the tensors under those dotted name prefixes (``sugar-bc train --init-skip``)."""
+    side_tokenizer: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """Arms, by name, whose policies get a second, fresh patch embedding added to their init's
+    (``sugar-bc train --side-tokenizer``); one flag per arm."""
     tasks: tuple[str, ...] | None = None
     """Tasks (default: every registered task; ``--quick``: two)."""
     demos: int = 10
@@ -155,7 +160,10 @@ class LeaderboardConfig:
         if unknown:
             raise ValueError(f"init_skip names {sorted(unknown)}, which are no arm with an init "
                              f"({[arm.name for arm in arms[1:]]})")
-        return arms
+        unknown = set(self.side_tokenizer) - {arm.name for arm in arms}
+        if unknown:
+            raise ValueError(f"side_tokenizer names {sorted(unknown)}, which are no arm ({[a.name for a in arms]})")
+        return [replace(arm, side_tokenizer=arm.name in self.side_tokenizer) for arm in arms]
 
     def task_list(self) -> tuple[str, ...]:
         import sugar_envs
@@ -183,7 +191,7 @@ class LeaderboardConfig:
 
 def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], arm: Arm, seed: int, run_dir: Path, demos: Path):
     overrides = {"tasks": tasks, "out": str(run_dir), "data": str(demos), "demos": config.demos, "init": arm.init,
-                 "init_skip": arm.skip}
+                 "init_skip": arm.skip, "side_tokenizer": arm.side_tokenizer}
     base = recipe_config(config.recipe, **overrides)
     trainer = base.trainer
     changes = {"seed": seed}
@@ -262,7 +270,8 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
     rate = {(r["arm"], r["seed"], r["task"]): 100 * r["successes"] / r["episodes"] for r in rows}
     header = "| arm | mean | " + " | ".join(short(t) for t in tasks) + " |"
     starts = [f"{arm.name}: " + ("no init" if arm.init is None else arm.init)
-              + (f" without {', '.join(arm.skip)}" if arm.skip else "") for arm in board_arms]
+              + (f" without {', '.join(arm.skip)}" if arm.skip else "")
+              + (" with a side tokenizer" if arm.side_tokenizer else "") for arm in board_arms]
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
              f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
              "Arms (the weights each starts from): " + "; ".join(starts) + ".", "",

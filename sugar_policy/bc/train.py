@@ -65,6 +65,9 @@ class TrainConfig:
     init_lr_scale: float = 0.4
     """With ``init``, the run trains at this times the learning rate (SUGAR: 2e-5 pre-trained against 5e-5 from
     scratch); the lr it trains at is what ``config.json`` records."""
+    side_tokenizer: bool = False
+    """Give the model a second patch embedding, fresh and added to the first with its output layer at zero (see
+    ``ModelConfig.side_tokenizer``): with ``init``, the pre-trained one is kept and this one learns beside it."""
     offset_penalty: float = 0.0
     """Weight of a penalty on the head's squared position offset (0 = SUGAR's loss); 0.01 kept a 10-demo run
     from fitting its targets through the offset with the heatmap off the target."""
@@ -208,7 +211,7 @@ class BehaviourCloning:
 
 def model_config_of(config: TrainConfig, text_dim: int) -> ModelConfig:
     """The preset with the run's overrides and the text encoder's feature size."""
-    overrides = {"text_dim": text_dim}
+    overrides = {"text_dim": text_dim, "side_tokenizer": config.side_tokenizer}
     if config.drop_path is not None:
         overrides["drop_path"] = config.drop_path
     return replace(PRESETS[config.preset], **overrides)

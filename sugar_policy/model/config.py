@@ -36,6 +36,10 @@ class ModelConfig:
     """Longest instruction (in text tokens) the learned text positions cover."""
     max_steps: int = 20
     """Keystep indices the step token can encode."""
+    side_tokenizer: bool = False
+    """Add a second mini-PointNet's tokens to the patch embedding's. Its output layer starts at zero, so a model
+    loaded from weights without it (every pre-training) starts as those weights and learns the side branch from
+    its own data."""
 
     def __post_init__(self) -> None:
         positive = ("num_points", "num_groups", "group_size", "dim", "depth", "heads", "text_dim",

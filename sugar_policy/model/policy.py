@@ -107,6 +107,7 @@ class SugarPolicy(nn.Module):
         self.apply(init_weights)
         for parameter in (self.text_pos, self.act_token, self.prompt_pos):
             nn.init.trunc_normal_(parameter, std=0.02)
+        self.encoder.silence_side_tokenizer()
 
     def prompts(self, prev_action: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor, step: torch.Tensor,
                 text: torch.Tensor, text_padding: torch.Tensor):

@@ -129,10 +129,18 @@ class PointEncoder(nn.Module):
         super().__init__()
         self.config = config
         self.tokenizer = MiniPointNet(config.pointnet_widths, config.dim)
+        self.side_tokenizer = MiniPointNet(config.pointnet_widths, config.dim) if config.side_tokenizer else None
         self.pos_embed = nn.Sequential(nn.Linear(3, 128), nn.GELU(), nn.Linear(128, config.dim))
         rates = torch.linspace(0, config.drop_path, config.depth).tolist()
         self.blocks = nn.ModuleList(Block(config.dim, config.heads, config.mlp_ratio, r) for r in rates)
         self.norm = nn.LayerNorm(config.dim)
+
+    def silence_side_tokenizer(self) -> None:
+        """Zero the side tokenizer's output layer (call after any weight init): it then adds nothing until trained."""
+        if self.side_tokenizer is not None:
+            last = self.side_tokenizer.stage2[-1]
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
 
     def group(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
               group_idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -150,6 +158,8 @@ class PointEncoder(nn.Module):
         """Tokens of the given groups only, centres (B, G', 3) and groups (B, G', S, 6): all of a cloud's groups,
         or the visible ones in masked point modelling (the masked ones never enter)."""
         x, pos = self.tokenizer(groups), self.pos_embed(centres)
+        if self.side_tokenizer is not None:
+            x = x + self.side_tokenizer(groups)
         layers = []
         for block in self.blocks:
             x = block(x + pos)

@@ -147,6 +147,21 @@ def test_an_arm_can_leave_parts_of_its_init_fresh(tmp_path):
     assert not (tmp_path / "typo").exists()  # refused before any demo is collected
 
 
+def test_an_arm_can_have_a_side_tokenizer(tmp_path):
+    from benchmarks.leaderboard import Arm, run_config
+
+    config = LeaderboardConfig(tasks=TASKS, pretrained=None, init=("side=sugar-cpu",), side_tokenizer=("side",))
+    assert config.arms() == [Arm("scratch", None), Arm("side", "sugar-cpu", side_tokenizer=True)]
+    runs = [run_config(config, TASKS, arm, 0, tmp_path / "run", tmp_path / "demos") for arm in config.arms()]
+    assert [run.side_tokenizer for run in runs] == [False, True]
+    rows = [{"arm": arm.name, "seed": 0, "task": task, "successes": 1, "episodes": 2, "train_steps": 5,
+             "recipe": {"trainer": {"steps": 5}}} for arm in config.arms() for task in TASKS]
+    starts = markdown(rows, config.arms(), (0,), TASKS, {}, config)
+    assert "side: sugar-cpu with a side tokenizer" in starts and "scratch: no init;" in starts
+    with pytest.raises(ValueError, match="side_tokenizer names"):
+        LeaderboardConfig(tasks=TASKS, pretrained=None, side_tokenizer=("pretrained",)).arms()
+
+
 def test_repeated_init_flags_add_arms_instead_of_replacing_each_other():
     import tyro
 

@@ -11,7 +11,7 @@ from sugar_envs.observation import ObservationConfig
 from sugar_envs.options import EnvOptions
 from sugar_policy.model.batch import PolicyBatch
 from sugar_policy.model.config import ModelConfig, TextConfig
-from sugar_policy.model.policy import SugarPolicy
+from sugar_policy.model.policy import SugarPolicy, policy_loss
 from sugar_policy.model.pretrained import (
     POLICY_FILE,
     WEIGHTS_FILE,
@@ -184,3 +184,32 @@ def test_the_shared_final_norm_can_be_skipped_under_either_name():
         assert policy.decoder.norm is policy.encoder.norm and "encoder.tokenizer.stage1.0.weight" in report["loaded"]
     with pytest.raises(ValueError, match="match no tensor"):
         check_init_skip("sugar-cpu", ("encoder.normal",))
+
+
+def test_a_side_tokenizer_starts_silent_on_loaded_weights_and_then_learns(tmp_path):
+    tiny_policy(seed=1).save_pretrained(tmp_path / "source")
+    source = SugarPolicy.from_pretrained(tmp_path / "source")
+    source.attach_text_encoder(HashTextEncoder())
+    torch.manual_seed(2)
+    sided = SugarPolicy(replace(TINY, side_tokenizer=True), TextConfig(), OPTIONS, ("SugarReachTarget-v0",))
+    sided.attach_text_encoder(HashTextEncoder())
+    report = load_matching_parameters(sided, tmp_path / "source")
+    side = sorted(k for k in sided.state_dict() if k.startswith("encoder.side_tokenizer."))
+    assert side and report["not_in_checkpoint"] == side and report["shape_mismatch"] == []
+    batch = PolicyBatch.collate([observation_sample(observation(seed), TINY, np.random.default_rng(seed))
+                                 for seed in range(4)])
+    sided.eval()
+    assert torch.equal(sided(batch).action(), source.eval()(batch).action())  # the side branch adds nothing yet
+    # it gets gradients through its zeroed output layer, and a step makes it add something
+    sided.train()
+    optimiser = torch.optim.SGD(sided.parameters(), lr=0.1)
+    policy_loss(sided(batch), torch.rand(4, 8)).total.backward()
+    assert sided.encoder.side_tokenizer.stage2[-1].weight.grad.abs().sum() > 0
+    optimiser.step()
+    sided.eval()
+    assert not torch.allclose(sided(batch).position, source(batch).position)
+    # saved and loaded again, the policy keeps its side branch
+    sided.save_pretrained(tmp_path / "sided")
+    again = SugarPolicy.from_pretrained(tmp_path / "sided")
+    assert again.config.side_tokenizer and torch.equal(again.encoder.side_tokenizer.stage2[-1].weight,
+                                                       sided.encoder.side_tokenizer.stage2[-1].weight)
