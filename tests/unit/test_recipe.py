@@ -184,3 +184,18 @@ def test_the_recipe_experiments_benchmark_trains_and_measures_both_splits(two_ta
     assert result["step"] == 2 and result["config"]["position_weight"] == 100
     assert set(result["heldout"]["per_task_position_cm"]) == {LONG, SHORT}
     assert len(result["train"]["per_task_position_cm"][LONG]) == 5
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_every_recipe_parses_into_its_settings(name):
+    parsed = parse_command("train", ["--recipe", name, "--tasks", "all", "--out", "run"]).config
+    assert parsed == recipe_config(name, tasks=("all",), out="run") and parsed.recipe == name
+    for key, value in RECIPES[name].items():
+        if not isinstance(value, dict):
+            assert getattr(parsed, key) == value, key
+    assert parsed.trainer.steps == RECIPES[name]["trainer"]["steps"]
+
+
+def test_the_yaw_recipe_is_the_ten_task_recipe_with_scenes_turned():
+    base, yaw = RECIPES["multitask-cpu"], dict(RECIPES["multitask-cpu-yaw"])
+    assert yaw.pop("yaw_augmentation") == 0.5 and yaw == base
