@@ -136,13 +136,13 @@ class TrainConfig:
         return cls(**values)
 
 
+# measured on 10 demos per task of the ten tasks, 2 cores (README, "The ten-task recipe")
+_MULTITASK_CPU = {"preset": "cpu", "balance_tasks": True, "position_weight": 100.0, "drop_path": 0.0,
+                  "trainer": {"steps": 15000, "minutes": 60.0, "optim": {"lr": 3e-4}}}
 RECIPES: dict[str, dict] = {
-    # measured on 10 demos per task of the ten tasks, 2 cores (README, "The ten-task recipe")
-    "multitask-cpu": {"preset": "cpu", "balance_tasks": True, "position_weight": 100.0, "drop_path": 0.0,
-                      "trainer": {"steps": 15000, "minutes": 60.0, "optim": {"lr": 3e-4}}},
+    "multitask-cpu": _MULTITASK_CPU,
     # the same with each training scene turned by up to 0.5 rad about the vertical (README, "The full board")
-    "multitask-cpu-yaw": {"preset": "cpu", "balance_tasks": True, "position_weight": 100.0, "drop_path": 0.0,
-                          "yaw_augmentation": 0.5, "trainer": {"steps": 15000, "minutes": 60.0, "optim": {"lr": 3e-4}}},
+    "multitask-cpu-yaw": {**_MULTITASK_CPU, "yaw_augmentation": 0.5},
 }
 """Named training recipes: ``TrainConfig`` fields (nested as in ``to_dict``) that ``--recipe`` sets as defaults."""
 

@@ -57,6 +57,8 @@ class ModelConfig:
             raise ValueError(f"pointnet_widths must be three positive ints, got {self.pointnet_widths!r}")
         if not 0 <= self.drop_path < 1:
             raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path!r}")
+        if not isinstance(self.side_tokenizer, bool):
+            raise ValueError(f"side_tokenizer must be a bool, got {self.side_tokenizer!r}")
         if self.mlp_ratio <= 0:
             raise ValueError(f"mlp_ratio must be > 0, got {self.mlp_ratio!r}")
 
