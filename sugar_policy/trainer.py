@@ -131,11 +131,12 @@ class WeightedEpochSampler(Sampler[int]):
 
 
 class Objective(Protocol):
-    """The loss of one batch; ``metric_names`` are the keys of the scalars it returns (first: the total)."""
+    """The loss of one batch at ``step`` (0 for the run's first step: a curriculum may weigh its losses by it);
+    ``metric_names`` are the keys of the scalars it returns (first: the total)."""
 
     metric_names: tuple[str, ...]
 
-    def __call__(self, model: torch.nn.Module, batch) -> tuple[torch.Tensor, dict[str, float]]: ...
+    def __call__(self, model: torch.nn.Module, batch, step: int) -> tuple[torch.Tensor, dict[str, float]]: ...
 
 
 def resolve_device(name: str) -> torch.device:
@@ -258,7 +259,7 @@ class Trainer:
                 dataset.set_epoch(epoch)
             for batch in loader:
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-                    loss, scalars = objective(trained, batch.to(self.device))
+                    loss, scalars = objective(trained, batch.to(self.device), step)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)

@@ -206,7 +206,8 @@ class BehaviourCloning:
     heatmap_sigma: float = 0.02
     metric_names: tuple[str, ...] = ("total", "position", "rotation", "openness", "offset", "heatmap")
 
-    def __call__(self, model: torch.nn.Module, batch: PolicyBatch) -> tuple[torch.Tensor, dict[str, float]]:
+    def __call__(self, model: torch.nn.Module, batch: PolicyBatch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        del step  # the same loss at every step
         loss = policy_loss(model(batch), batch.target, self.offset_penalty, self.position_weight,
                            self.heatmap_weight, self.heatmap_sigma)
         return loss.total, loss.scalars()

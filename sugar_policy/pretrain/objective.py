@@ -24,6 +24,8 @@ from sugar_policy.pretrain.losses import (
 from sugar_policy.strict import reject_unknown_keys
 
 TASK_NAMES = ("mpm", "cml", "ins", "reg", "gps", "pla")
+STAGE1_TASKS = ("mpm", "cml")
+"""The tasks a batch of single objects can train: what stage 1 may train."""
 
 
 @dataclass(frozen=True)
@@ -71,22 +73,30 @@ class PretrainLossConfig:
 
 
 class PretrainObjective:
-    """``objective(model, batch) -> (total, scalars)`` for the shared Trainer."""
+    """``objective(model, batch, step) -> (total, scalars)`` for the shared Trainer: the first ``stage1_steps``
+    steps train only ``stage1_tasks`` (default: every task of weight > 0), the later ones every task of weight
+    > 0."""
 
     metric_names = ("total", "mpm", "mpm_xyz", "mpm_colour", "cml", "cml_text", "cml_image", "ins", "ins_mask_bce",
                     "ins_mask_dice", "ins_objectness", "ins_feature", "reg", "reg_bce", "reg_dice", "reg_choice",
                     "gps", "gps_bce", "gps_pose", "pla")
 
-    def __init__(self, config: PretrainLossConfig):
+    def __init__(self, config: PretrainLossConfig, stage1_steps: int = 0, stage1_tasks: frozenset[str] | None = None):
         self.config = config
         self.tasks = frozenset(name for name in TASK_NAMES if getattr(config, name) > 0)
         """Tasks of weight 0 are not computed (a single-task run, such as the scratch rows of pretrain-eval)."""
         if not self.tasks:
             raise ValueError("every task has weight 0: nothing to train")
+        self.stage1_steps = stage1_steps
+        self.stage1_tasks = self.tasks if stage1_tasks is None else frozenset(stage1_tasks)
+        if stage1_steps and not (self.stage1_tasks and self.stage1_tasks <= self.tasks):
+            raise ValueError(f"stage 1's tasks {sorted(self.stage1_tasks)} must be a non-empty subset of the tasks "
+                             f"of weight > 0 {sorted(self.tasks)}")
 
-    def __call__(self, model: torch.nn.Module, batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def __call__(self, model: torch.nn.Module, batch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
         c = self.config
-        out = model(batch, mask_ratio=c.mask_ratio, tasks=self.tasks)
+        tasks = self.stage1_tasks if step < self.stage1_steps else self.tasks
+        out = model(batch, mask_ratio=c.mask_ratio, tasks=tasks)
         losses, scalars = {}, {}
         if "mpm" in out:
             losses["mpm"], parts = chamfer_with_colour(out["mpm"].pred, out["mpm"].target, c.colour_weight)

@@ -41,7 +41,7 @@ from sugar_policy.pretrain.data import (
     sub_corpus,
 )
 from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
-from sugar_policy.pretrain.objective import PretrainLossConfig, PretrainObjective
+from sugar_policy.pretrain.objective import STAGE1_TASKS, PretrainLossConfig, PretrainObjective
 from sugar_policy.pretrain.text_bank import TextBank
 from sugar_policy.strict import reject_unknown_keys
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig, init_distributed
@@ -74,6 +74,9 @@ class PretrainConfig:
     """Stochastic depth of the encoder and decoder (SUGAR pre-trains with 0.1)."""
     stage1_share: float = 0.2
     """Share of the steps in stage 1 (single objects, masked points + cross-modal) before stage 2 (all five)."""
+    stage1_tasks: tuple[str, ...] = STAGE1_TASKS
+    """Tasks stage 1 trains, of ``mpm`` and ``cml`` (SUGAR: both). Stage 2 trains every task of weight > 0; a task
+    of weight 0 is trained in neither stage."""
     mix: tuple[int, int, int] = (2, 1, 1)
     """Stage 2's batches of single objects : multi-object scenes : grasp scenes (SUGAR: 2 : 1 : 1)."""
     val_samples: int = 64
@@ -132,6 +135,11 @@ class PretrainConfig:
         kinds = self.place_kinds
         if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(PLACE_KINDS):
             raise ValueError(f"place_kinds must be distinct kinds of {PLACE_KINDS}, got {kinds!r}")
+        tasks = self.stage1_tasks
+        if not tasks or len(set(tasks)) != len(tasks) or not set(tasks) <= set(STAGE1_TASKS):
+            raise ValueError(f"stage1_tasks must be distinct tasks of {STAGE1_TASKS}, got {tasks!r}")
+        if self.stage1_steps and not self.trained_stage1_tasks:
+            raise ValueError(f"stage 1 trains nothing: its tasks {tasks} all have loss weight 0")
         if not are_dotted_prefixes(self.freeze):
             raise ValueError(f"freeze must be dotted parameter-name prefixes like 'encoder.tokenizer', got "
                              f"{self.freeze!r}")
@@ -143,6 +151,11 @@ class PretrainConfig:
     def trained_place_kinds(self) -> tuple[str, ...]:
         """The kinds of place phrase the run trains on (none without ``places_per_scene``)."""
         return self.place_kinds if self.places_per_scene else ()
+
+    @property
+    def trained_stage1_tasks(self) -> frozenset[str]:
+        """The tasks stage 1 trains: those of ``stage1_tasks`` with a loss weight > 0."""
+        return frozenset(name for name in self.stage1_tasks if getattr(self.loss, name) > 0)
 
     @property
     def stage1_steps(self) -> int:
@@ -158,6 +171,7 @@ class PretrainConfig:
         values["mix"] = tuple(values.get("mix", (2, 1, 1)))
         values["place_kinds"] = tuple(values.get("place_kinds", ("side",)))  # runs saved before far-side places
         values["freeze"] = tuple(values.get("freeze", ()))
+        values["stage1_tasks"] = tuple(values.get("stage1_tasks", STAGE1_TASKS))  # runs saved before the option
         for key, kind in (("prep", SamplePrepConfig), ("loss", PretrainLossConfig), ("heads", PretrainHeadsConfig),
                           ("text", TextConfig)):
             if isinstance(values.get(key), dict):
@@ -315,7 +329,8 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
         with torch.no_grad():
             return validator(model)
 
-    last = trainer.fit(build, PretrainBatch.collate, PretrainObjective(config.loss), save, resume=resume,
+    objective = PretrainObjective(config.loss, config.stage1_steps, config.trained_stage1_tasks)
+    last = trainer.fit(build, PretrainBatch.collate, objective, save, resume=resume,
                        no_decay_names=NO_DECAY, on_checkpoint=validate if validator else None,
                        find_unused_parameters=True)
     if rank == 0:

@@ -171,7 +171,7 @@ def test_every_kind_trains_its_tasks(dataset, place_dataset, places):
         start = data.offsets[kind][0]
         batch = PretrainBatch.collate([data[start], data[start + 1]])
         model.zero_grad()
-        total, scalars = objective(model, batch)
+        total, scalars = objective(model, batch, step=0)
         total.backward()
         trained = set(TASKS_OF[kind]) - ({"pla"} if not places else set())
         assert trained <= set(scalars) and not (set(TASK_NAMES) - trained) & set(scalars)
@@ -179,6 +179,23 @@ def test_every_kind_trains_its_tasks(dataset, place_dataset, places):
         assert model.encoder.tokenizer.stage1[0].weight.grad.abs().sum() > 0
         if kind == "multi" and places:
             assert model.place_offset[0].weight.grad.abs().sum() > 0 and scalars["pla"] > 0
+
+
+def test_stage_one_trains_only_its_tasks_and_stage_two_all_of_weight_above_zero(dataset):
+    torch.manual_seed(0)
+    model = SugarPretrainModel(PRESETS["cpu"], PretrainHeadsConfig())
+    objective = PretrainObjective(PretrainLossConfig(), stage1_steps=3, stage1_tasks=frozenset({"mpm"}))
+    start = dataset.offsets["single"][0]
+    batch = PretrainBatch.collate([dataset[start], dataset[start + 1]])
+    for step, trained in ((0, {"mpm"}), (2, {"mpm"}), (3, {"mpm", "cml"})):
+        model.zero_grad()
+        total, scalars = objective(model, batch, step=step)
+        total.backward()
+        assert set(scalars) & set(TASK_NAMES) == trained, step
+        cml_grad = model.cml_tokens.grad
+        assert (cml_grad is not None and cml_grad.abs().sum() > 0) == ("cml" in trained), step
+    with pytest.raises(ValueError, match="subset"):
+        PretrainObjective(PretrainLossConfig(cml=0.0), stage1_steps=3, stage1_tasks=frozenset({"cml"}))
 
 
 def test_place_targets_are_the_named_points_in_the_network_frame(place_dataset):

@@ -6,6 +6,7 @@ import csv
 import itertools
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -23,7 +24,7 @@ from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrain
 from sugar_policy.pretrain.masks import mask_iou, mask_iou_rows
 from sugar_policy.pretrain.metrics import average_precision, picked_object_hits
 from sugar_policy.pretrain.objective import PretrainLossConfig
-from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain
+from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain, saved_pretrain_config
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
 from tests.unit.pretrain_corpus import scene, write_pretrain_corpus, write_sub_corpus
 
@@ -185,6 +186,21 @@ def test_cli_refuses_bad_options(corpus, tmp_path, capsys):
     assert not (tmp_path / "r2").exists()
 
 
+def test_stage_one_can_train_masked_points_alone(corpus, tmp_path):
+    config = replace(config_for(corpus, tmp_path / "mpm-first"), stage1_tasks=("mpm",))  # stage 1: steps 1-2
+    pretrain(config)
+    with open(RunLayout(config.out).metrics) as handle:
+        rows = {int(r["step"]): r for r in csv.DictReader(handle)}
+    assert [bool(rows[step]["cml"]) for step in range(1, 7)] == [False, False, True, True, False, True]
+    assert all(rows[step]["mpm"] for step in (1, 2, 3, 6))  # single and multi batches, in both stages
+    assert saved_pretrain_config(Path(config.out)).stage1_tasks == ("mpm",)
+    with pytest.raises(ValueError, match="stage1_tasks"):
+        replace(config, stage1_tasks=("mpm", "gps"))
+    with pytest.raises(ValueError, match="stage 1 trains nothing"):
+        replace(config, stage1_tasks=("cml",), loss=PretrainLossConfig(cml=0.0))
+    assert replace(config, stage1_share=0.0, stage1_tasks=("cml",), loss=PretrainLossConfig(cml=0.0))
+
+
 def test_average_precision_and_iou_by_hand():
     # ranked hits T, F, T of 2 positives: precision 1 at recall 0.5, 2/3 at recall 1
     assert average_precision([0.9, 0.8, 0.7], [True, False, True], 2) == pytest.approx(0.5 * 1 + 0.5 * 2 / 3)
@@ -302,7 +318,6 @@ def test_a_frozen_patch_embedding_keeps_its_starting_weights(corpus, run, tmp_pa
 
 def test_shipping_a_run_writes_fp16_weights_with_their_hash_and_provenance(run, corpus, tmp_path):
     import importlib.util
-    from pathlib import Path
 
     from sugar_policy.pretrain.shipped import sha256_of
 
