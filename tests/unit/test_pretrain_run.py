@@ -181,6 +181,8 @@ def test_a_grounding_target_is_grouped_by_whether_training_saw_its_category():
 def test_cli_refuses_bad_options(corpus, tmp_path, capsys):
     assert main(["pretrain", "--data", str(corpus), "--out", str(tmp_path / "r"), "--stage1-share", "2"]) == 2
     assert "stage1_share" in capsys.readouterr().err
+    assert main(["pretrain", "--data", str(corpus), "--out", str(tmp_path / "r"), "--stage1-tasks", "mpm", "gps"]) == 2
+    assert "stage1_tasks" in capsys.readouterr().err
     assert main(["pretrain", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r2")]) == 2
     assert "no sub-corpus" in capsys.readouterr().err
     assert not (tmp_path / "r2").exists()
