@@ -60,12 +60,16 @@ def plot_curves(run: str | Path) -> Path:
             if series:
                 steps, values = zip(*series, strict=True)
                 axis.plot(steps, values, marker="o" if axis is axes[1, column] else None, markersize=3)
+            else:  # a task of weight 0 (or a metric not validated) says so instead of showing empty axes
+                axis.text(0.5, 0.5, "not in this run", ha="center", va="center", transform=axis.transAxes,
+                          color="grey")
             if stage2:
                 axis.axvline(stage2, color="grey", linestyle=":", linewidth=1)
             axis.set_title(title, fontsize=9)
             axis.set_xlabel("step", fontsize=8)
             axis.grid(alpha=0.3)
-        axes[0, column].set_yscale("log")
+        if losses.get(loss):
+            axes[0, column].set_yscale("log")
     figure.suptitle(f"pre-training {run.name}" + (f" (dotted: stage 2 from step {stage2})" if stage2 else ""),
                     fontsize=11)
     figure.tight_layout()
