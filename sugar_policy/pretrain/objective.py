@@ -63,6 +63,12 @@ class PretrainLossConfig:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
 
+    @property
+    def trained_tasks(self) -> frozenset[str]:
+        """The tasks of weight > 0: those a run computes (a single-task run, such as the scratch rows of
+        pretrain-eval, computes one)."""
+        return frozenset(name for name in TASK_NAMES if getattr(self, name) > 0)
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -83,8 +89,7 @@ class PretrainObjective:
 
     def __init__(self, config: PretrainLossConfig, stage1_steps: int = 0, stage1_tasks: frozenset[str] | None = None):
         self.config = config
-        self.tasks = frozenset(name for name in TASK_NAMES if getattr(config, name) > 0)
-        """Tasks of weight 0 are not computed (a single-task run, such as the scratch rows of pretrain-eval)."""
+        self.tasks = config.trained_tasks
         if not self.tasks:
             raise ValueError("every task has weight 0: nothing to train")
         self.stage1_steps = stage1_steps

@@ -155,7 +155,7 @@ class PretrainConfig:
     @property
     def trained_stage1_tasks(self) -> frozenset[str]:
         """The tasks stage 1 trains: those of ``stage1_tasks`` with a loss weight > 0."""
-        return frozenset(name for name in self.stage1_tasks if getattr(self.loss, name) > 0)
+        return frozenset(self.stage1_tasks) & self.loss.trained_tasks
 
     @property
     def stage1_steps(self) -> int:
