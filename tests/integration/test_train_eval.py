@@ -148,6 +148,7 @@ def test_heldout_reports_per_keystep_errors(demos, tmp_path, capsys):
     row = report["keysteps"][0]
     assert row["samples"] == 3 and 0 <= row["within_1cm"] <= row["within_2cm"] <= 1
     assert row["position_median_cm"] > 0 and 0 <= row["rotation_median_deg"] <= 180
+    assert 0 <= row["tilt_median_deg"] <= 180 and 0 <= row["turn_median_deg"] <= 180
     assert 0 <= row["heatmap_near_target"] <= 1
-    assert "pos cm" in capsys.readouterr().out
+    assert "pos cm" in (printed := capsys.readouterr().out) and "turn" in printed
     assert sugar_bc(["heldout", "--checkpoint", str(tmp_path / "run"), "--data", str(tmp_path / "nowhere")]) == 2
