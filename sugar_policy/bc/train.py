@@ -68,6 +68,10 @@ class TrainConfig:
     side_tokenizer: bool = False
     """Give the model a second patch embedding, fresh and added to the first with its output layer at zero (see
     ``ModelConfig.side_tokenizer``): with ``init``, the pre-trained one is kept and this one learns beside it."""
+    relative_rotation: bool = False
+    """Predict each keystep's orientation as a turn from the gripper's current one (``ModelConfig.relative_rotation``;
+    not in SUGAR): keeping the orientation, as most keysteps after a grasp's approach do, is the head's output at
+    zero. Its weights load from any pre-training, whose heads are not the policy's."""
     offset_penalty: float = 0.0
     """Weight of a penalty on the head's squared position offset (0 = SUGAR's loss); 0.01 kept a 10-demo run
     from fitting its targets through the offset with the heatmap off the target."""
@@ -215,7 +219,8 @@ class BehaviourCloning:
 
 def model_config_of(config: TrainConfig, text_dim: int) -> ModelConfig:
     """The preset with the run's overrides and the text encoder's feature size."""
-    overrides = {"text_dim": text_dim, "side_tokenizer": config.side_tokenizer}
+    overrides = {"text_dim": text_dim, "side_tokenizer": config.side_tokenizer,
+                 "relative_rotation": config.relative_rotation}
     if config.drop_path is not None:
         overrides["drop_path"] = config.drop_path
     return replace(PRESETS[config.preset], **overrides)

@@ -40,6 +40,10 @@ class ModelConfig:
     """Add a second mini-PointNet's tokens to the patch embedding's. Its output layer starts at zero, so a model
     loaded from weights without it (every pre-training) starts as those weights and learns the side branch from
     its own data."""
+    relative_rotation: bool = False
+    """Predict the keystep's orientation as a turn from the gripper's current one (the gripper state's quaternion
+    times the head's), so that keeping the orientation is the head's output at zero. False: the head predicts the
+    orientation itself (SUGAR)."""
 
     def __post_init__(self) -> None:
         positive = ("num_points", "num_groups", "group_size", "dim", "depth", "heads", "text_dim",
@@ -57,8 +61,9 @@ class ModelConfig:
             raise ValueError(f"pointnet_widths must be three positive ints, got {self.pointnet_widths!r}")
         if not 0 <= self.drop_path < 1:
             raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path!r}")
-        if not isinstance(self.side_tokenizer, bool):
-            raise ValueError(f"side_tokenizer must be a bool, got {self.side_tokenizer!r}")
+        for name in ("side_tokenizer", "relative_rotation"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.mlp_ratio <= 0:
             raise ValueError(f"mlp_ratio must be > 0, got {self.mlp_ratio!r}")
 

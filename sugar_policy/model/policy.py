@@ -35,6 +35,14 @@ def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
     return torch.stack([roll, pitch, yaw], dim=-1)
 
 
+def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(..., 4) Hamilton product a * b of quaternions w x y z (b's rotation applied first, in a's frame)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
 def sinusoidal_table(length: int, dim: int) -> torch.Tensor:
     position = torch.arange(length, dtype=torch.float32)[:, None]
     frequency = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
@@ -165,6 +173,9 @@ class SugarPolicy(nn.Module):
         pooled = (heatmap[..., None] * features).sum(1)  # B d
         out = self.head(torch.cat([act, pooled], dim=1))  # B 8
         quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, 5:8]
+        if self.config.relative_rotation:  # a turn from the gripper's orientation: the identity at output zero
+            turn = F.normalize(out[:, :4] + out.new_tensor([1.0, 0.0, 0.0, 0.0]), dim=1)
+            quaternion = quat_multiply(F.normalize(batch.prev_action[:, 3:7], dim=1), turn)
         position = (anchor + offset) * batch.radius[:, None] + batch.centre
         centres = encoding.centres * batch.radius[:, None, None] + batch.centre[:, None]
         return PolicyOutput(position=position, quaternion=quaternion, open_logit=open_logit, heatmap=heatmap,

@@ -15,7 +15,14 @@ from sugar_policy.model.grouping import (
     group_cloud_torch,
     knn_indices,
 )
-from sugar_policy.model.policy import PolicyOutput, SugarPolicy, count_parameters, policy_loss, quat_to_euler
+from sugar_policy.model.policy import (
+    PolicyOutput,
+    SugarPolicy,
+    count_parameters,
+    policy_loss,
+    quat_multiply,
+    quat_to_euler,
+)
 
 TINY = ModelConfig(num_points=256, num_groups=32, group_size=16, dim=64, depth=3, heads=4,
                    pointnet_widths=(16, 32, 64), drop_path=0.0, text_dim=24, max_text_tokens=16)
@@ -190,3 +197,35 @@ def test_tiny_policy_overfits_a_handful_of_keysteps():
     assert loss.total.item() < 0.05 * first
     assert (out.position - target[:, :3]).norm(dim=1).max() < 0.05
     assert ((out.open_logit > 0).float() == target[:, 7]).all()
+
+
+def test_quat_multiply_composes_rotations_as_transforms3d_does():
+    from transforms3d.quaternions import qmult
+
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(2, 5, 4))
+    ours = quat_multiply(torch.tensor(a), torch.tensor(b)).numpy()
+    assert np.allclose(ours, np.stack([qmult(x, y) for x, y in zip(a, b, strict=True)]), atol=1e-12)
+
+
+def test_a_relative_rotation_head_keeps_the_gripper_orientation_at_output_zero_and_turns_from_it():
+    torch.manual_seed(0)
+    relative = SugarPolicy(replace(TINY, relative_rotation=True)).eval()
+    batch = inputs(TINY)
+    current = torch.nn.functional.normalize(batch.prev_action[:, 3:7], dim=1)
+    last = relative.head[-1]
+    with torch.no_grad():
+        last.weight.zero_(), last.bias.zero_()
+    assert torch.allclose(relative(batch).quaternion, current, atol=1e-6)
+    with torch.no_grad():
+        last.bias[:4] = torch.tensor([0.0, 0.0, 0.0, 1.0])  # + identity: a quarter turn about the tool's z
+    quarter = torch.tensor([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)], dtype=torch.float32)
+    expected = quat_multiply(current, quarter.expand(2, 4))
+    assert torch.allclose(relative(batch).quaternion, expected, atol=1e-6)
+    # the same weights without the option predict the head's own quaternion, whatever the gripper holds
+    absolute = SugarPolicy(TINY).eval()
+    absolute.load_state_dict(relative.state_dict())
+    assert torch.allclose(absolute(batch).quaternion, torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 2), atol=1e-6)
+    assert ModelConfig.from_dict(replace(TINY, relative_rotation=True).to_dict()).relative_rotation
+    with pytest.raises(ValueError, match="relative_rotation must be a bool"):
+        replace(TINY, relative_rotation=1)
