@@ -71,7 +71,8 @@ class TrainConfig:
     relative_rotation: bool = False
     """Predict each keystep's orientation as a turn from the gripper's current one (``ModelConfig.relative_rotation``;
     not in SUGAR): keeping the orientation, as most keysteps after a grasp's approach do, is the head's output at
-    zero. Its weights load from any pre-training, whose heads are not the policy's."""
+    zero. It brought the held-out error at such keysteps to 1-3 degrees without raising closed-loop success at step
+    3000 of the ten-task recipe (``docs/pretraining.md``)."""
     offset_penalty: float = 0.0
     """Weight of a penalty on the head's squared position offset (0 = SUGAR's loss); 0.01 kept a 10-demo run
     from fitting its targets through the offset with the heatmap off the target."""
