@@ -38,12 +38,12 @@ def trace_summary(report: dict) -> dict:
     episodes = report["results"]
     states = [[step["task_state"] for step in episode["trace"]] for episode in episodes]
     has_grasp = any("grasped" in state for episode in states for state in episode)
-    turns = [rotation_parts_deg(np.array([e["trace"][1]["action"][3:7]], float),
-                                np.array([e["trace"][0]["action"][3:7]], float))[2][0]
-             for e in episodes if len(e["trace"]) > 1]
+    pairs = [e["trace"][:2] for e in episodes if len(e["trace"]) > 1]
+    turns = rotation_parts_deg(np.array([second["action"][3:7] for _, second in pairs], float).reshape(-1, 4),
+                               np.array([first["action"][3:7] for first, _ in pairs], float).reshape(-1, 4))[2]
     return {"episodes": len(episodes), "successes": sum(bool(e["success"]) for e in episodes),
             "ever_grasped": sum(any(s.get("grasped") for s in episode) for episode in states) if has_grasp else None,
-            "turn_first_two_keysteps_deg": float(np.median(turns)) if turns else None}
+            "turn_first_two_keysteps_deg": float(np.median(turns)) if len(turns) else None}
 
 
 def heldout_row(directory: Path, task: str, keystep: int) -> dict:

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from transforms3d.quaternions import qmult
 
 from benchmarks.grasp_traces import main, parse_run, trace_summary
 
@@ -14,9 +15,7 @@ DOWN = [0.0, 1.0, 0.0, 0.0]  # w x y z: half a turn about x, the tool pointing d
 def turned(quaternion, degrees):
     """``quaternion`` turned about its own z by ``degrees`` (w x y z)."""
     half = np.radians(degrees) / 2
-    w, x, y, z = quaternion
-    c, s = np.cos(half), np.sin(half)  # q * (c, 0, 0, s)
-    return [w * c - z * s, x * c + y * s, y * c - x * s, z * c + w * s]
+    return qmult(quaternion, [np.cos(half), 0.0, 0.0, np.sin(half)]).tolist()
 
 
 def episode(success, grasped, turn):
