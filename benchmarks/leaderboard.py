@@ -9,11 +9,12 @@ with the same recipe, evaluated on the same episodes; pre-trained against scratc
 Arms: ``scratch`` (no init) and ``pretrained`` (``--pretrained``, the shipped ``sugar-cpu``) by default; each
 ``--init [NAME=]RUN_OR_NAME`` adds one, and ``--init-skip NAME=PREFIX[,PREFIX...]`` leaves parts of its init
 fresh (``sugar-bc train --init-skip``); ``--side-tokenizer NAME`` gives arm ``NAME`` a second, fresh patch embedding
-(``sugar-bc train --side-tokenizer``). Every arm trains with ``--recipe`` (``multitask-cpu``) on ``--demos``
-demos per task (variation 0, from seed ``--demo-seed``), for each of ``--seeds``; an arm with an init trains at
-the recipe's ``init_lr_scale`` times its learning rate, as SUGAR does, and the run config records it. Each
-trained policy is evaluated on ``--episodes`` scenes per task from seed ``--eval-seed`` with the task's keystep
-limit and the env's retries.
+(``sugar-bc train --side-tokenizer``); ``--action-from-place NAME`` starts arm ``NAME``'s [act] token and position
+head as its init's place head (``sugar-bc train --init-action-from-place``). Every arm trains with ``--recipe``
+(``multitask-cpu``) on ``--demos`` demos per task (variation 0, from seed ``--demo-seed``), for each of
+``--seeds``; an arm with an init trains at the recipe's ``init_lr_scale`` times its learning rate, as SUGAR does,
+and the run config records it. Each trained policy is evaluated on ``--episodes`` scenes per task from seed
+``--eval-seed`` with the task's keystep limit and the env's retries.
 
 Under ``--out`` (``outputs/leaderboard``): ``demos/``, ``runs/<arm>/seed_<s>/`` (run, eval, train report),
 ``results.json`` (every run and task: successes, episodes, Wilson 95% interval, checkpoint, commit, recipe),
@@ -37,6 +38,7 @@ from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, is_train
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, check_init_skip, recipe_config
+from sugar_policy.model.pretrained import missing_place_head
 
 QUICK_TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
 QUICK_MINUTES = 7.0
@@ -56,6 +58,7 @@ class Arm:
     init: str | None
     skip: tuple[str, ...] = ()
     side_tokenizer: bool = False
+    action_from_place: bool = False
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,9 @@ class LeaderboardConfig:
     side_tokenizer: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
     """Arms, by name, whose policies get a second, fresh patch embedding added to their init's
     (``sugar-bc train --side-tokenizer``); one flag per arm."""
+    action_from_place: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """Arms, by name, whose [act] token and position head start as their init's place head
+    (``sugar-bc train --init-action-from-place``); one flag per arm."""
     tasks: tuple[str, ...] | None = None
     """Tasks (default: every registered task; ``--quick``: two)."""
     demos: int = 10
@@ -163,7 +169,12 @@ class LeaderboardConfig:
         unknown = set(self.side_tokenizer) - {arm.name for arm in arms}
         if unknown:
             raise ValueError(f"side_tokenizer names {sorted(unknown)}, which are no arm ({[a.name for a in arms]})")
-        return [replace(arm, side_tokenizer=arm.name in self.side_tokenizer) for arm in arms]
+        unknown = set(self.action_from_place) - {arm.name for arm in arms if arm.init is not None}
+        if unknown:
+            raise ValueError(f"action_from_place names {sorted(unknown)}, which are no arm with an init "
+                             f"({[arm.name for arm in arms[1:]]})")
+        return [replace(arm, side_tokenizer=arm.name in self.side_tokenizer,
+                        action_from_place=arm.name in self.action_from_place) for arm in arms]
 
     def task_list(self) -> tuple[str, ...]:
         import sugar_envs
@@ -191,7 +202,8 @@ class LeaderboardConfig:
 
 def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], arm: Arm, seed: int, run_dir: Path, demos: Path):
     overrides = {"tasks": tasks, "out": str(run_dir), "data": str(demos), "demos": config.demos, "init": arm.init,
-                 "init_skip": arm.skip, "side_tokenizer": arm.side_tokenizer}
+                 "init_skip": arm.skip, "side_tokenizer": arm.side_tokenizer,
+                 "init_action_from_place": arm.action_from_place}
     base = recipe_config(config.recipe, **overrides)
     trainer = base.trainer
     changes = {"seed": seed}
@@ -271,7 +283,8 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
     header = "| arm | mean | " + " | ".join(short(t) for t in tasks) + " |"
     starts = [f"{arm.name}: " + ("no init" if arm.init is None else arm.init)
               + (f" without {', '.join(arm.skip)}" if arm.skip else "")
-              + (" with a side tokenizer" if arm.side_tokenizer else "") for arm in board_arms]
+              + (" with a side tokenizer" if arm.side_tokenizer else "")
+              + (" with its place head as the action head" if arm.action_from_place else "") for arm in board_arms]
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
              f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
              "Arms (the weights each starts from): " + "; ".join(starts) + ".", "",
@@ -361,6 +374,8 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     for arm in arms:  # a mistyped prefix fails now, not after the demos
         if arm.skip:
             check_init_skip(arm.init, arm.skip)
+        if arm.action_from_place and missing_place_head(arm.init):
+            raise ValueError(f"arm {arm.name}: {arm.init} has no place head for --action-from-place")
     start = time.perf_counter()
     ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
     if config.heldout_demos:

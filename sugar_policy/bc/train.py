@@ -26,6 +26,8 @@ from sugar_policy.model.pretrained import (
     RunLayout,
     are_dotted_prefixes,
     load_matching_parameters,
+    load_place_head,
+    missing_place_head,
     unmatched_prefixes,
     weight_names,
 )
@@ -65,6 +67,10 @@ class TrainConfig:
     init_lr_scale: float = 0.4
     """With ``init``, the run trains at this times the learning rate (SUGAR: 2e-5 pre-trained against 5e-5 from
     scratch); the lr it trains at is what ``config.json`` records."""
+    init_action_from_place: bool = False
+    """With ``init`` from a pre-training with the place head (``--places-per-scene``), start the [act] token and the
+    position head as that head (``load_place_head``), which finds a named point the way the policy finds its next
+    position; the rotation and openness outputs start fresh (not in SUGAR, whose policy head starts fresh)."""
     side_tokenizer: bool = False
     """Give the model a second patch embedding, fresh and added to the first with its output layer at zero (see
     ``ModelConfig.side_tokenizer``): with ``init``, the pre-trained one is kept and this one learns beside it."""
@@ -119,6 +125,10 @@ class TrainConfig:
             raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
         if not 0 < self.init_lr_scale <= 1:
             raise ValueError(f"init_lr_scale must be in (0, 1], got {self.init_lr_scale}")
+        if not isinstance(self.init_action_from_place, bool):
+            raise ValueError(f"init_action_from_place must be a bool, got {self.init_action_from_place!r}")
+        if self.init_action_from_place and self.init is None:
+            raise ValueError("init_action_from_place needs init (the pre-training whose place head it loads)")
         if self.init_skip and self.init is None:
             raise ValueError("init_skip needs init (the pre-trained weights it leaves out parts of)")
         if not are_dotted_prefixes(self.init_skip):
@@ -279,6 +289,9 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
                          "without --data, which collects into the cache)")
     if config.init is not None:
         check_init_skip(config.init, config.init_skip)
+        if config.init_action_from_place and missing_place_head(config.init):
+            raise ValueError(f"init_action_from_place: {config.init} has no place head (missing "
+                             f"{missing_place_head(config.init)}); pre-train with --places-per-scene")
         config = with_init_lr(config)
     rank, world = init_distributed()
     layout = RunLayout(config.out)
@@ -303,6 +316,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         policy.attach_text_encoder(text_encoder)
         if config.init is not None and not resume:
             report = load_matching_parameters(policy, config.init, config.init_skip)
+            if config.init_action_from_place:
+                report["from_place_head"] = load_place_head(policy, config.init)
             if rank == 0:
                 write_json_atomic(layout.root / "init_report.json", report)
                 tqdm.write(f"init from {config.init}: {len(report['loaded'])} tensors loaded, "

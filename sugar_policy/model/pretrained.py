@@ -268,6 +268,48 @@ def load_matching_parameters(model: torch.nn.Module, source: str | Path, skip: t
     }
 
 
+PLACE_HEAD = ("place_token", "place_pos", "place_offset.0.weight", "place_offset.0.bias", "place_offset.2.weight",
+              "place_offset.2.bias")
+"""The pre-training's place head (``SugarPretrainModel.locate``): a [place] token, its position, and the offset MLP."""
+OFFSET_ROWS = slice(5, 8)
+"""The rows of the policy head's output layer that give the position offset (``SugarPolicy.forward``)."""
+
+
+def missing_place_head(source: str | Path) -> list[str]:
+    """The tensors of ``PLACE_HEAD`` that the weights at ``source`` lack (all of them: no place head)."""
+    names = set(weight_names(source))
+    return [name for name in PLACE_HEAD if name not in names]
+
+
+def load_place_head(policy: torch.nn.Module, source: str | Path) -> list[str]:
+    """Start the policy's [act] token and position head as the pre-training's place head, which finds a point the
+    same way (softmax over the groups' cosine similarity with its token's output, weighted centre, then an offset
+    MLP of that output and the weighted feature): ``act_token`` <- ``place_token``, the [act] prompt position <-
+    ``place_pos``, the head's hidden layer <- ``place_offset.0`` and its offset rows <- ``place_offset.2``. The
+    rotation and openness rows keep their fresh values. Returns the policy tensors written."""
+    from safetensors import safe_open
+
+    missing = missing_place_head(source)
+    if missing:
+        raise ValueError(f"{source} has no place head (missing {missing}): pre-train with --places-per-scene")
+    with safe_open(str(resolve_weights_dir(source) / WEIGHTS_FILE), "pt") as weights:
+        place = {name: weights.get_tensor(name).float() for name in PLACE_HEAD}
+    hidden, out = policy.head[0], policy.head[2]
+    targets = [(policy.act_token.data, place["place_token"]),
+               (policy.prompt_pos.data[:, :1], place["place_pos"]),
+               (hidden.weight.data, place["place_offset.0.weight"]), (hidden.bias.data, place["place_offset.0.bias"]),
+               (out.weight.data[OFFSET_ROWS], place["place_offset.2.weight"]),
+               (out.bias.data[OFFSET_ROWS], place["place_offset.2.bias"])]
+    for target, value in targets:
+        if target.shape != value.shape:
+            raise ValueError(f"the place head of {source} has shape {tuple(value.shape)} where the policy has "
+                             f"{tuple(target.shape)} (another model size?)")
+    with torch.no_grad():
+        for target, value in targets:
+            target.copy_(value)
+    return ["act_token", "prompt_pos[0]", "head.0.weight", "head.0.bias", "head.2.weight[5:8]", "head.2.bias[5:8]"]
+
+
 def write_checkpoint_dir(final: Path, write) -> Path:
     """Create the directory ``final`` through a temporary sibling that ``write(tmp)`` fills, then a rename."""
     tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")

@@ -162,6 +162,27 @@ def test_an_arm_can_have_a_side_tokenizer(tmp_path):
         LeaderboardConfig(tasks=TASKS, pretrained=None, side_tokenizer=("pretrained",)).arms()
 
 
+def test_an_arm_can_start_its_action_head_as_its_inits_place_head(tmp_path):
+    from benchmarks.leaderboard import Arm, run_config
+
+    config = LeaderboardConfig(tasks=TASKS, pretrained=None, init=("act=sugar-cpu-places",),
+                               action_from_place=("act",))
+    assert config.arms() == [Arm("scratch", None), Arm("act", "sugar-cpu-places", action_from_place=True)]
+    runs = [run_config(config, TASKS, arm, 0, tmp_path / "run", tmp_path / "demos") for arm in config.arms()]
+    assert [run.init_action_from_place for run in runs] == [False, True]
+    rows = [{"arm": arm.name, "seed": 0, "task": task, "successes": 1, "episodes": 2, "train_steps": 5,
+             "recipe": {"trainer": {"steps": 5}}} for arm in config.arms() for task in TASKS]
+    assert "act: sugar-cpu-places with its place head as the action head" in markdown(rows, config.arms(), (0,),
+                                                                                       TASKS, {}, config)
+    with pytest.raises(ValueError, match="action_from_place names"):
+        LeaderboardConfig(tasks=TASKS, pretrained=None, action_from_place=("scratch",)).arms()
+    no_places = LeaderboardConfig(out=str(tmp_path / "none"), tasks=TASKS, pretrained="sugar-cpu",
+                                  action_from_place=("pretrained",))
+    with pytest.raises(ValueError, match="no place head"):
+        run_leaderboard(no_places)
+    assert not (tmp_path / "none").exists()  # refused before any demo is collected
+
+
 def test_repeated_init_flags_add_arms_instead_of_replacing_each_other():
     import tyro
 

@@ -95,3 +95,17 @@ def test_an_option_given_twice_is_an_error_not_a_silent_last_one_wins(capsys):
     config = parse_command("train", ["--tasks", "SugarReachTarget-v0", "--out", "x", "--init", "sugar-cpu",
                                      "--init-skip", "decoder", "encoder.tokenizer"]).config
     assert config.init_skip == ("decoder", "encoder.tokenizer")
+
+
+def test_the_place_head_start_needs_an_init_that_has_one(capsys, tmp_path):
+    config = parse_command("train", ["--tasks", "SugarReachTarget-v0", "--out", "x", "--init", "sugar-cpu-places",
+                                     "--init-action-from-place"]).config
+    assert config.init_action_from_place and config.init == "sugar-cpu-places"
+    assert main(["train", "--tasks", "SugarReachTarget-v0", "--out", "x", "--data", "d",
+                 "--init-action-from-place"]) == 2
+    assert "init_action_from_place needs init" in capsys.readouterr().err
+    # sugar-cpu was pre-trained without places: refused before the run directory is written
+    out = tmp_path / "run"
+    assert main(["train", "--tasks", "SugarReachTarget-v0", "--out", str(out), "--data", str(tmp_path),
+                 "--init", "sugar-cpu", "--init-action-from-place"]) == 2
+    assert "sugar-cpu has no place head" in capsys.readouterr().err and not out.exists()

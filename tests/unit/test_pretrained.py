@@ -213,3 +213,40 @@ def test_a_side_tokenizer_starts_silent_on_loaded_weights_and_then_learns(tmp_pa
     again = SugarPolicy.from_pretrained(tmp_path / "sided")
     assert again.config.side_tokenizer and torch.equal(again.encoder.side_tokenizer.stage2[-1].weight,
                                                        sided.encoder.side_tokenizer.stage2[-1].weight)
+
+
+def test_the_action_head_can_start_as_the_pretrainings_place_head(tmp_path):
+    from sugar_policy.model.pretrained import OFFSET_ROWS, load_place_head
+    from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
+    from sugar_policy.pretrain.run import load_pretrained_model, save_pretrained_model
+
+    torch.manual_seed(3)
+    for name in ("places", "no-places"):
+        (tmp_path / name).mkdir()
+    save_pretrained_model(SugarPretrainModel(TINY, PretrainHeadsConfig(place=True)), tmp_path / "places", 5,
+                          TextConfig())
+    source = load_pretrained_model(tmp_path / "places")
+    policy = tiny_policy(seed=2)
+    fresh = {k: v.clone() for k, v in policy.state_dict().items()}
+    written = load_place_head(policy, tmp_path / "places")
+    assert "act_token" in written
+    assert torch.equal(policy.act_token, source.place_token)
+    assert torch.equal(policy.prompt_pos[:, :1], source.place_pos)
+    assert torch.equal(policy.prompt_pos[:, 1:], fresh["prompt_pos"][:, 1:])  # [pact] and step keep theirs
+    assert torch.equal(policy.head[0].weight, source.place_offset[0].weight)
+    assert torch.equal(policy.head[2].weight[OFFSET_ROWS], source.place_offset[2].weight)
+    assert torch.equal(policy.head[2].bias[OFFSET_ROWS], source.place_offset[2].bias)
+    # rotation and openness rows start fresh
+    assert torch.equal(policy.head[2].weight[:5], fresh["head.2.weight"][:5])
+    # the same head on the same inputs gives the place head's offset
+    inputs = torch.randn(4, 2 * TINY.dim)
+    assert torch.allclose(policy.head(inputs)[:, OFFSET_ROWS], source.place_offset(inputs))
+
+    save_pretrained_model(SugarPretrainModel(TINY), tmp_path / "no-places", 5, TextConfig())
+    with pytest.raises(ValueError, match="no place head"):
+        load_place_head(tiny_policy(), tmp_path / "no-places")
+    narrower = SugarPolicy(replace(TINY, dim=16, heads=2))
+    before = {k: v.clone() for k, v in narrower.state_dict().items()}
+    with pytest.raises(ValueError, match="shape"):
+        load_place_head(narrower, tmp_path / "places")
+    assert all(torch.equal(v, before[k]) for k, v in narrower.state_dict().items())  # nothing half-written
