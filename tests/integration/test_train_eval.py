@@ -99,6 +99,24 @@ def test_init_loads_parameters_by_name_and_shape(demos, tmp_path):
     assert not (tmp_path / "typo").exists()
 
 
+def test_the_action_head_can_start_as_the_shipped_place_head(demos, tmp_path):
+    from safetensors import safe_open
+
+    from sugar_policy.model.pretrained import OFFSET_ROWS, resolve_weights_dir
+
+    train(config(demos, tmp_path / "act", steps=1, init="sugar-cpu-places", init_action_from_place=True))
+    report = json.loads((tmp_path / "act" / "init_report.json").read_text())
+    assert "act_token" in report["from_place_head"] and "text_proj.weight" in report["loaded"]
+    with safe_open(str(resolve_weights_dir("sugar-cpu-places") / "model.safetensors"), "pt") as shipped:
+        place_token = shipped.get_tensor("place_token").float()
+        place_bias = shipped.get_tensor("place_offset.2.bias").float()
+    policy = SugarPolicy.from_pretrained(tmp_path / "act")
+    # one optimiser step at a learning rate of 4e-5 moves each value far less than 1e-3
+    assert torch.allclose(policy.act_token, place_token, atol=1e-3)
+    assert torch.allclose(policy.head[2].bias[OFFSET_ROWS], place_bias, atol=1e-3)
+    assert (policy.act_token - place_token).abs().max() > 0  # and it trained
+
+
 def test_a_trained_policy_runs_in_a_plain_gymnasium_loop(demos, tmp_path):
     train(config(demos, tmp_path / "run", steps=2))
     policy = SugarPolicy.from_pretrained(tmp_path / "run")
