@@ -23,6 +23,8 @@ from sugar_policy.model.processor import observation_sample
 from sugar_policy.model.transformer import PointEncoder, PromptDecoder, init_weights
 
 HEATMAP_TEMPERATURE = 0.1
+OFFSET_ROWS = slice(5, 8)
+"""The outputs of the head that give the position offset (after the quaternion's 4 and the open logit)."""
 
 
 def quat_to_euler(q: torch.Tensor) -> torch.Tensor:
@@ -172,7 +174,7 @@ class SugarPolicy(nn.Module):
         anchor = (heatmap[..., None] * encoding.centres).sum(1)  # B 3, normalised coordinates
         pooled = (heatmap[..., None] * features).sum(1)  # B d
         out = self.head(torch.cat([act, pooled], dim=1))  # B 8
-        quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, 5:8]
+        quaternion, open_logit, offset = F.normalize(out[:, :4], dim=1), out[:, 4], out[:, OFFSET_ROWS]
         if self.config.relative_rotation:  # a turn from the gripper's orientation: the identity at output zero
             turn = F.normalize(out[:, :4] + out.new_tensor([1.0, 0.0, 0.0, 0.0]), dim=1)
             quaternion = quat_multiply(F.normalize(batch.prev_action[:, 3:7], dim=1), turn)

@@ -26,6 +26,7 @@ from safetensors.torch import load_model, save_model
 from sugar_envs.files import write_json_atomic
 from sugar_envs.options import EnvOptions
 from sugar_policy.model.config import ModelConfig, TextConfig
+from sugar_policy.model.policy import OFFSET_ROWS
 
 POLICY_FILE = "policy.json"
 PRETRAINED_FILE = "pretrained.json"
@@ -271,8 +272,6 @@ def load_matching_parameters(model: torch.nn.Module, source: str | Path, skip: t
 PLACE_HEAD = ("place_token", "place_pos", "place_offset.0.weight", "place_offset.0.bias", "place_offset.2.weight",
               "place_offset.2.bias")
 """The pre-training's place head (``SugarPretrainModel.locate``): a [place] token, its position, and the offset MLP."""
-OFFSET_ROWS = slice(5, 8)
-"""The rows of the policy head's output layer that give the position offset (``SugarPolicy.forward``)."""
 
 
 def missing_place_head(source: str | Path) -> list[str]:

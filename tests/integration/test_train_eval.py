@@ -102,7 +102,8 @@ def test_init_loads_parameters_by_name_and_shape(demos, tmp_path):
 def test_the_action_head_can_start_as_the_shipped_place_head(demos, tmp_path):
     from safetensors import safe_open
 
-    from sugar_policy.model.pretrained import OFFSET_ROWS, resolve_weights_dir
+    from sugar_policy.model.policy import OFFSET_ROWS
+    from sugar_policy.model.pretrained import resolve_weights_dir
 
     train(config(demos, tmp_path / "act", steps=1, init="sugar-cpu-places", init_action_from_place=True))
     report = json.loads((tmp_path / "act" / "init_report.json").read_text())

@@ -216,7 +216,8 @@ def test_a_side_tokenizer_starts_silent_on_loaded_weights_and_then_learns(tmp_pa
 
 
 def test_the_action_head_can_start_as_the_pretrainings_place_head(tmp_path):
-    from sugar_policy.model.pretrained import OFFSET_ROWS, load_place_head
+    from sugar_policy.model.policy import OFFSET_ROWS
+    from sugar_policy.model.pretrained import load_place_head
     from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
     from sugar_policy.pretrain.run import load_pretrained_model, save_pretrained_model
 
