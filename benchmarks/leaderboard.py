@@ -38,7 +38,7 @@ from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, is_train
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, check_init_skip, recipe_config
-from sugar_policy.model.pretrained import missing_place_head
+from sugar_policy.model.pretrained import require_place_head
 
 QUICK_TASKS = ("SugarReachTarget-v0", "SugarPushButton-v0")
 QUICK_MINUTES = 7.0
@@ -374,8 +374,8 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     for arm in arms:  # a mistyped prefix fails now, not after the demos
         if arm.skip:
             check_init_skip(arm.init, arm.skip)
-        if arm.action_from_place and missing_place_head(arm.init):
-            raise ValueError(f"arm {arm.name}: {arm.init} has no place head for --action-from-place")
+        if arm.action_from_place:
+            require_place_head(arm.init)
     start = time.perf_counter()
     ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
     if config.heldout_demos:

@@ -27,7 +27,7 @@ from sugar_policy.model.pretrained import (
     are_dotted_prefixes,
     load_matching_parameters,
     load_place_head,
-    missing_place_head,
+    require_place_head,
     unmatched_prefixes,
     weight_names,
 )
@@ -289,9 +289,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
                          "without --data, which collects into the cache)")
     if config.init is not None:
         check_init_skip(config.init, config.init_skip)
-        if config.init_action_from_place and missing_place_head(config.init):
-            raise ValueError(f"init_action_from_place: {config.init} has no place head (missing "
-                             f"{missing_place_head(config.init)}); pre-train with --places-per-scene")
+        if config.init_action_from_place:
+            require_place_head(config.init)
         config = with_init_lr(config)
     rank, world = init_distributed()
     layout = RunLayout(config.out)

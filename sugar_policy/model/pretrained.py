@@ -274,10 +274,12 @@ PLACE_HEAD = ("place_token", "place_pos", "place_offset.0.weight", "place_offset
 """The pre-training's place head (``SugarPretrainModel.locate``): a [place] token, its position, and the offset MLP."""
 
 
-def missing_place_head(source: str | Path) -> list[str]:
-    """The tensors of ``PLACE_HEAD`` that the weights at ``source`` lack (all of them: no place head)."""
+def require_place_head(source: str | Path) -> None:
+    """ValueError when the weights at ``source`` lack a tensor of ``PLACE_HEAD`` (a pre-training without places)."""
     names = set(weight_names(source))
-    return [name for name in PLACE_HEAD if name not in names]
+    missing = [name for name in PLACE_HEAD if name not in names]
+    if missing:
+        raise ValueError(f"{source} has no place head (missing {missing}): pre-train with --places-per-scene")
 
 
 def load_place_head(policy: torch.nn.Module, source: str | Path) -> list[str]:
@@ -288,25 +290,25 @@ def load_place_head(policy: torch.nn.Module, source: str | Path) -> list[str]:
     rotation and openness rows keep their fresh values. Returns the policy tensors written."""
     from safetensors import safe_open
 
-    missing = missing_place_head(source)
-    if missing:
-        raise ValueError(f"{source} has no place head (missing {missing}): pre-train with --places-per-scene")
+    require_place_head(source)
     with safe_open(str(resolve_weights_dir(source) / WEIGHTS_FILE), "pt") as weights:
         place = {name: weights.get_tensor(name).float() for name in PLACE_HEAD}
     hidden, out = policy.head[0], policy.head[2]
-    targets = [(policy.act_token.data, place["place_token"]),
-               (policy.prompt_pos.data[:, :1], place["place_pos"]),
-               (hidden.weight.data, place["place_offset.0.weight"]), (hidden.bias.data, place["place_offset.0.bias"]),
-               (out.weight.data[OFFSET_ROWS], place["place_offset.2.weight"]),
-               (out.bias.data[OFFSET_ROWS], place["place_offset.2.bias"])]
-    for target, value in targets:
+    rows = f"[{OFFSET_ROWS.start}:{OFFSET_ROWS.stop}]"
+    targets = {"act_token": (policy.act_token.data, place["place_token"]),
+               "prompt_pos[0]": (policy.prompt_pos.data[:, :1], place["place_pos"]),
+               "head.0.weight": (hidden.weight.data, place["place_offset.0.weight"]),
+               "head.0.bias": (hidden.bias.data, place["place_offset.0.bias"]),
+               f"head.2.weight{rows}": (out.weight.data[OFFSET_ROWS], place["place_offset.2.weight"]),
+               f"head.2.bias{rows}": (out.bias.data[OFFSET_ROWS], place["place_offset.2.bias"])}
+    for target, value in targets.values():
         if target.shape != value.shape:
             raise ValueError(f"the place head of {source} has shape {tuple(value.shape)} where the policy has "
                              f"{tuple(target.shape)} (another model size?)")
     with torch.no_grad():
-        for target, value in targets:
+        for target, value in targets.values():
             target.copy_(value)
-    return ["act_token", "prompt_pos[0]", "head.0.weight", "head.0.bias", "head.2.weight[5:8]", "head.2.bias[5:8]"]
+    return list(targets)
 
 
 def write_checkpoint_dir(final: Path, write) -> Path:
