@@ -127,8 +127,14 @@ and the processes thrash (as in ``sugar-bc collect``; OpenBLAS's threads cost a 
 Rendering gives the same pixels with any thread count, and OpenBLAS the same products."""
 
 
-def _init_worker(policy_dir: str, device: str) -> None:
+TEXT_STATES_WAIT_S = 300.0
+"""How long a spawned worker waits for the instructions' text states before it builds its own text encoder."""
+
+
+def _init_worker(policy_dir: str, device: str, text_states) -> None:
     import torch
+
+    from sugar_policy.model.text import HandedOverTextEncoder
 
     for key, value in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(key, value)
@@ -136,7 +142,37 @@ def _init_worker(policy_dir: str, device: str) -> None:
     torch.set_num_threads(1)  # as the parent: the policy's arithmetic must not depend on --workers
     deferred = contextlib.ExitStack()  # held for the process's life: its exit frees what the closes leave
     deferred.enter_context(collection_deferred())
-    _worker.update(policy=SugarPolicy.from_pretrained(policy_dir, device), envs={}, deferred=deferred)
+    policy = SugarPolicy.from_pretrained(policy_dir, device)
+    policy.attach_text_encoder(HandedOverTextEncoder(policy.text_config, policy.config.text_dim,
+                                                     lambda: _received_text_states(text_states)))
+    _worker.update(policy=policy, envs={}, deferred=deferred)
+
+
+def _received_text_states(text_states) -> dict | None:
+    import queue
+
+    import torch
+
+    try:
+        states = text_states.get(timeout=TEXT_STATES_WAIT_S)
+    except queue.Empty:
+        return None
+    return None if states is None else {text: torch.from_numpy(array) for text, array in states.items()}
+
+
+def _hand_over_text_states(policy: SugarPolicy, jobs: list[tuple], text_states, receivers: int) -> None:
+    """Encode every job's instruction here, where the text encoder is needed anyway, and hand the states to the
+    ``receivers`` spawned workers, which then never build one (the same encoder on one thread: the same states).
+    They get None if encoding fails, and build their own."""
+    from sugar_envs.registry import get_task
+
+    states = None
+    try:
+        texts = sorted({get_task(task).instructions(variation)[0] for task, _, variation, *_ in jobs})
+        states = {text: state.numpy() for text, state in policy.text_encoder.states(texts).items()}
+    finally:
+        for _ in range(receivers):
+            text_states.put(states)
 
 
 def _episode_job(task_id: str, episode_seed: int, variation: int, record: bool, out: str | None) -> dict:
@@ -241,14 +277,16 @@ def _run_jobs(jobs: list[tuple], workers: int, policy: SugarPolicy, bar):
             yield _run_here(job, bar)
         return
     context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
+    text_states = context.Queue()
     with _single_threaded_env(), ProcessPoolExecutor(
             workers - 1, mp_context=context, initializer=_init_worker,
-            initargs=(str(policy.source), str(next(policy.parameters()).device))) as pool:
+            initargs=(str(policy.source), str(next(policy.parameters()).device), text_states)) as pool:
         # two per worker: its next episode already waits in the pool when one ends, so a worker never waits for
         # this feeder thread, which shares the GIL with this process's own episode (30-40 ms an episode otherwise)
         feeder = _Feeder(pool, queue, 2 * (workers - 1), bar)
         feeder.start()
         try:
+            _hand_over_text_states(policy, jobs, text_states, workers - 1)  # while the workers start
             while feeder.error is None and (job := queue.take()) is not None:
                 yield _run_here(job, bar)
         except BaseException:

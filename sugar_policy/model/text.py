@@ -8,6 +8,7 @@ no image-text weights can be installed from a package registry, so a path is req
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -34,12 +35,16 @@ class CachedTextEncoder(nn.Module):
         raise NotImplementedError
 
     @torch.no_grad()
-    def encode(self, texts: list[str], device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
-        states = []
+    def states(self, texts: list[str]) -> dict[str, torch.Tensor]:
+        """Text -> its (L, D) float32 token states, encoded where not cached yet."""
         for text in texts:
             if text not in self._cache:
                 self._cache[text] = self._encode_one(text).float().cpu()
-            states.append(self._cache[text])
+        return {text: self._cache[text] for text in texts}
+
+    def encode(self, texts: list[str], device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+        cached = self.states(texts)
+        states = [cached[text] for text in texts]
         length = max(len(s) for s in states)
         tokens = torch.zeros(len(states), length, self.feature_dim)
         padding = torch.ones(len(states), length, dtype=torch.bool)
@@ -107,6 +112,32 @@ class OpenCLIPTextEncoder(CachedTextEncoder):
             raise TextEncoderError(f"openclip model {type(m).__name__} gives {states.shape[-1]}-d tokens, "
                                    f"feature_dim says {self.feature_dim}")
         return states
+
+
+class HandedOverTextEncoder(CachedTextEncoder):
+    """Token states encoded by another process, received on first use (``receive``: text -> (L, D) float32
+    states, or None when none came); the encoder ``config`` names is built only for a text not among them.
+    Building MiniLM costs a process about 2.6 s, nearly all of it transformers' imports."""
+
+    def __init__(self, config: TextConfig, feature_dim: int, receive: Callable[[], dict[str, torch.Tensor] | None]):
+        super().__init__()
+        self.feature_dim = feature_dim
+        self._config, self._receive, self._inner = config, receive, None
+
+    def states(self, texts: list[str]) -> dict[str, torch.Tensor]:
+        if self._receive is not None:
+            self._cache.update(self._receive() or {})
+            self._receive = None
+        return super().states(texts)
+
+    def _encode_one(self, text: str) -> torch.Tensor:
+        if self._inner is None:
+            inner = build_text_encoder(self._config)
+            if inner.feature_dim != self.feature_dim:
+                raise TextEncoderError(f"text encoder gives {inner.feature_dim}-d tokens, the handed-over states "
+                                       f"are {self.feature_dim}-d")
+            self._inner = inner
+        return self._inner._encode_one(text)
 
 
 def build_text_encoder(config: TextConfig | None = None) -> CachedTextEncoder:

@@ -60,6 +60,43 @@ def test_eval_with_two_workers_gives_the_results_of_one(tmp_path):
     assert (tmp_path / "eval" / "SugarPushButton-v0.json").exists()
 
 
+def test_a_spawned_worker_runs_on_the_handed_over_instruction_states_without_a_text_encoder(tmp_path, monkeypatch):
+    import multiprocessing
+
+    import torch
+
+    from sugar_policy.bc import evaluate
+
+    for key in evaluate.SINGLE_THREAD_ENV:  # monkeypatch undoes what the worker's start sets
+        if key in os.environ:
+            monkeypatch.setenv(key, os.environ[key])
+        else:
+            monkeypatch.delenv(key, raising=False)
+    threads = torch.get_num_threads()
+
+    task = "SugarReachTarget-v0"
+    policy = SugarPolicy(PRESETS["cpu"], TextConfig(), EnvOptions(), (task,)).eval()
+    policy = SugarPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
+    text_states = multiprocessing.get_context("spawn").Queue()
+    evaluate._hand_over_text_states(policy, [(task, 200, 0, False, None), (task, 201, 0, False, None)],
+                                    text_states, 1)
+    reference = evaluate_task(policy, task, 1, 200, [0])["results"][0]
+    saved = dict(evaluate._worker)
+    try:
+        evaluate._init_worker(str(policy.source), "cpu", text_states)
+        result = evaluate._episode_job(task, 200, 0, False, None)
+        worker_encoder = evaluate._worker["policy"].text_encoder
+        assert worker_encoder._inner is None  # every instruction came with the hand-over
+        assert result == reference
+    finally:
+        for env in evaluate._worker.get("envs", {}).values():
+            env.close()
+        evaluate._worker.pop("deferred").close()
+        evaluate._worker.clear()
+        evaluate._worker.update(saved)
+        torch.set_num_threads(threads)
+
+
 def test_episodes_are_taken_a_task_at_a_time_costliest_task_first():
     from sugar_policy.bc.evaluate import episode_order
 

@@ -38,3 +38,37 @@ def test_missing_backends_and_weights_raise_clear_errors(tmp_path):
     with pytest.raises(TextEncoderError, match="open-clip-torch|checkpoint"):
         build_text_encoder(TextConfig("openclip", checkpoint=str(tmp_path / "missing.pt"), model_name="ViT-B-32",
                                       feature_dim=512))
+
+
+def test_handed_over_states_are_served_without_building_an_encoder_and_a_miss_builds_one(monkeypatch, minilm):
+    from sugar_policy.model import text
+
+    handed = minilm.states(["reach the red target"])
+    received, built = [], []
+
+    def receive():
+        received.append(True)
+        return handed
+
+    def build(config):
+        built.append(config)
+        return minilm
+
+    monkeypatch.setattr(text, "build_text_encoder", build)
+    encoder = text.HandedOverTextEncoder(TextConfig(), 384, receive)
+    tokens, _ = encoder.encode(["reach the red target"])
+    assert torch.equal(tokens[0], handed["reach the red target"]) and received == [True] and not built
+    other, _ = encoder.encode(["reach the blue target"])
+    assert len(built) == 1 and received == [True]  # received once; the miss built the encoder once
+    assert torch.equal(other, minilm.encode(["reach the blue target"])[0])
+
+
+def test_nothing_handed_over_builds_the_encoder_and_a_wrong_size_is_refused(monkeypatch, minilm):
+    from sugar_policy.model import text
+
+    monkeypatch.setattr(text, "build_text_encoder", lambda config: minilm)
+    encoder = text.HandedOverTextEncoder(TextConfig(), 384, lambda: None)
+    assert torch.equal(encoder.encode(["reach the red target"])[0], minilm.encode(["reach the red target"])[0])
+    wrong = text.HandedOverTextEncoder(TextConfig(), 512, lambda: None)
+    with pytest.raises(TextEncoderError, match="384-d tokens"):
+        wrong.encode(["reach the red target"])
