@@ -1,6 +1,7 @@
 """Keystep env throughput: per task and Panda mesh, median seconds per keystep split into plan / execute /
 observe, and scripted-expert episodes per minute, for this release and the previous one (ManiSkill's controller
-setting the drive targets, the floor drawn, and its fusion, kept below as ``previous_fusion``) alternated episode
+setting the drive targets, the floor drawn, the pictures read through ManiSkill's ``get_obs`` and its fusion, kept
+below as ``previous_camera_points`` and ``previous_fusion``) alternated episode
 by episode on one env; then, per task, both releases' observation of one scene with the cameras' render and the
 fusion timed apart. Prints tables and writes JSON.
 
@@ -25,6 +26,7 @@ import numpy as np
 import sugar_envs
 from sugar_envs import keystep_env
 from sugar_envs.base_task import set_drawn
+from sugar_envs.cameras import CAMERA_UIDS
 from sugar_envs.files import write_json_atomic
 from sugar_envs.fusion import TABLE_TOP_Z, FusedCloud, fuse_points, sample_fixed, voxel_first_indices_by_rows
 from sugar_envs.options import EnvOptions
@@ -46,7 +48,8 @@ def previous_release(env):
     unwrapped.task.lowest_observed_z = None
     try:
         with mock.patch.object(keystep_env, "DirectDrive", lambda task: None), \
-                mock.patch.object(unwrapped, "fuse", functools.partial(unwrapped.fuse, fusion=previous_fusion)):
+                mock.patch.object(unwrapped, "fuse", functools.partial(unwrapped.fuse, fusion=previous_fusion)), \
+                mock.patch.object(unwrapped, "camera_points", functools.partial(previous_camera_points, unwrapped)):
             yield
     finally:
         unwrapped.task.lowest_observed_z = lowest
@@ -76,6 +79,26 @@ def measure(task_id: str, mesh: str, episodes: int) -> list[dict]:
                      "success": sum(r.success for r in rollouts[name]), "keysteps": len(timings), **medians,
                      "keystep_s": sum(medians.values()), "episodes_per_min": 60 * episodes / seconds[name]})
     return rows
+
+
+def previous_camera_points(unwrapped) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The previous release's ``KeystepEnv.camera_points``: each camera's pictures through ManiSkill's ``get_obs``
+    (torch tensors), read between the other cameras' renders."""
+    task = unwrapped.task
+    task.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+    xyz, rgb, seg = [], [], []
+    sensors = task.scene.sensors
+    for uid in CAMERA_UIDS:
+        sensors[uid].capture()
+    for uid in CAMERA_UIDS:
+        sensor = sensors[uid]
+        images = sensor.get_obs(rgb=True, depth=False, position=True, segmentation=True)
+        cam2world = sensor.get_params()["cam2world_gl"][0].cpu().numpy().astype(np.float64)
+        points = images["position"][0].cpu().numpy().reshape(-1, 3).astype(np.float64) / 1000.0
+        xyz.append(points @ cam2world[:3, :3].T + cam2world[:3, 3])
+        rgb.append(images["rgb"][0].cpu().numpy().reshape(-1, 3))
+        seg.append(images["segmentation"][0].cpu().numpy().reshape(-1).astype(np.int32))
+    return np.concatenate(xyz), np.concatenate(rgb), np.concatenate(seg)
 
 
 def previous_voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -113,22 +136,23 @@ def measure_observation(task_id: str, repeats: int) -> dict:
     unwrapped = env.unwrapped
     ground = unwrapped.task.table_scene.ground
 
-    def observe(floor_drawn: bool, fusion) -> tuple[FusedCloud, float, float]:
+    def observe(floor_drawn: bool, camera_points, fusion) -> tuple[FusedCloud, float, float]:
         """One observation of the scene: the cloud, the render's and the fusion's seconds."""
         set_drawn(ground, floor_drawn)
         start = time.perf_counter()
-        raw = unwrapped.camera_points()
+        raw = camera_points()
         rendered = time.perf_counter()
         cloud = unwrapped.fuse(*raw, fusion=fusion)
         return cloud, rendered - start, time.perf_counter() - rendered
 
-    releases = {"current": (False, fuse_points), "previous": (True, previous_fusion)}
+    releases = {"current": (False, unwrapped.camera_points, fuse_points),
+                "previous": (True, functools.partial(previous_camera_points, unwrapped), previous_fusion)}
     seconds = {f"{name}_{part}": [] for name in releases for part in ("render", "fusion")}
     same = True
     for _ in range(repeats):
         clouds = []
-        for name, (floor_drawn, fusion) in releases.items():
-            cloud, render_s, fusion_s = observe(floor_drawn, fusion)
+        for name, (floor_drawn, camera_points, fusion) in releases.items():
+            cloud, render_s, fusion_s = observe(floor_drawn, camera_points, fusion)
             seconds[f"{name}_render"].append(render_s)
             seconds[f"{name}_fusion"].append(fusion_s)
             clouds.append(cloud)

@@ -20,7 +20,7 @@ import torch
 from gymnasium import spaces
 
 from sugar_envs.actions import parse_action
-from sugar_envs.cameras import CAMERA_UIDS
+from sugar_envs.cameras import CAMERA_UIDS, read_pictures
 from sugar_envs.drive import DirectDrive
 from sugar_envs.fusion import FusedCloud, fuse_points
 from sugar_envs.observation import MAX_KEYSTEPS, is_int, observation_space
@@ -309,15 +309,14 @@ class KeystepEnv(gymnasium.Env):
         sensors = task.scene.sensors
         for uid in CAMERA_UIDS:
             sensors[uid].capture()
-        for uid in CAMERA_UIDS:
-            sensor = sensors[uid]
-            images = sensor.get_obs(rgb=True, depth=False, position=True, segmentation=True)
-            cam2world = sensor.get_params()["cam2world_gl"][0].cpu().numpy().astype(np.float64)
-            points = images["position"][0].cpu().numpy().reshape(-1, 3).astype(np.float64) / 1000.0
+        # every picture read before the first torch call (the camera poses): see read_pictures
+        pictures = [read_pictures(sensors[uid], self.config.shader_pack) for uid in CAMERA_UIDS]
+        for uid, (colour, position_mm, segmentation) in zip(CAMERA_UIDS, pictures, strict=True):
+            cam2world = sensors[uid].get_params()["cam2world_gl"][0].cpu().numpy().astype(np.float64)
+            points = position_mm.reshape(-1, 3).astype(np.float64) / 1000.0
             xyz.append(points @ cam2world[:3, :3].T + cam2world[:3, 3])
-            colour = images["rgb"][0].cpu().numpy()
             rgb.append(colour.reshape(-1, 3))
-            seg.append(images["segmentation"][0].cpu().numpy().reshape(-1).astype(np.int32))
+            seg.append(segmentation.reshape(-1))
             if self.render_mode == "rgb_array":
                 self._images[uid] = colour
         return np.concatenate(xyz), np.concatenate(rgb), np.concatenate(seg)

@@ -1,4 +1,5 @@
-"""The observation cloud is bit-identical to the previous release's fusion of the same camera points, and to the
+"""The observation cloud is bit-identical to the previous release's fusion of the same camera points, the camera
+points to those read through ManiSkill's ``get_obs`` as the previous release did, and the cloud to the
 observation of an env that draws the floor (one made for pictures), on every task."""
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 pytest.importorskip("sapien")
 
 import sugar_envs  # noqa: E402
-from benchmarks.env_throughput import previous_fusion  # noqa: E402
+from benchmarks.env_throughput import previous_camera_points, previous_fusion  # noqa: E402
 from sugar_envs.fusion import voxel_first_indices, voxel_first_indices_by_rows  # noqa: E402
 from sugar_envs.options import EnvOptions  # noqa: E402
 from sugar_envs.rollout import run_expert  # noqa: E402
@@ -21,6 +22,8 @@ def test_fused_clouds_equal_those_of_the_previous_release(task_id):
     obs, _ = env.reset(seed=0)
     raw = env.unwrapped.camera_points()
     assert raw[0].shape[0] == 3 * 128 * 128 and raw[1].dtype == np.uint8
+    for ours, theirs in zip(raw, previous_camera_points(env.unwrapped), strict=True):
+        assert ours.dtype == theirs.dtype and np.array_equal(ours, theirs)
     fast, reference = env.unwrapped.fuse(*raw), env.unwrapped.fuse(*raw, fusion=previous_fusion)
     env.close()
     for name in ("xyz", "rgb", "instance_id"):
@@ -29,6 +32,22 @@ def test_fused_clouds_equal_those_of_the_previous_release(task_id):
     assert np.array_equal(voxel_first_indices(xyz, 0.005), voxel_first_indices_by_rows(xyz, 0.005))
     assert len(np.unique(seg)) > 3
     assert np.array_equal(np.concatenate([fast.xyz, fast.rgb], axis=1), obs["pointcloud"])  # the same render
+
+
+def test_the_default_shader_packs_pictures_are_read_as_maniskill_reads_them():
+    from sugar_envs.observation import ObservationConfig
+
+    env = EnvOptions(observation=ObservationConfig(shader_pack="default")).make("SugarPickLift-v0",
+                                                                               render_mode="rgb_array")
+    env.reset(seed=0)
+    raw = env.unwrapped.camera_points()
+    reference = previous_camera_points(env.unwrapped)
+    pictures = env.render()
+    env.close()
+    for ours, theirs in zip(raw, reference, strict=True):
+        assert ours.dtype == theirs.dtype and np.array_equal(ours, theirs)
+    assert len(np.unique(raw[2])) > 3 and raw[1].max() > 100
+    assert np.array_equal(pictures, np.concatenate(np.split(reference[1].reshape(-1, 128, 3), 3), axis=1))
 
 
 @pytest.mark.parametrize("task_id", sugar_envs.task_ids())
