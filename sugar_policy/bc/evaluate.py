@@ -160,6 +160,15 @@ def _received_text_states(text_states) -> dict | None:
     return None if states is None else {text: torch.from_numpy(array) for text, array in states.items()}
 
 
+def text_states_queue(context):
+    """The queue that hands the instructions' text states to the spawned workers. A worker that never runs an
+    episode never reads its copy (about 20 kB per instruction), and a process exits only once its queue's data is
+    in the pipe, which a full pipe never takes: this process does not wait for that at exit."""
+    text_states = context.Queue()
+    text_states.cancel_join_thread()
+    return text_states
+
+
 def _hand_over_text_states(policy: SugarPolicy, jobs: list[tuple], text_states, receivers: int) -> None:
     """Encode every job's instruction here, where the text encoder is needed anyway, and hand the states to the
     ``receivers`` spawned workers, which then never build one (the same encoder on one thread: the same states).
@@ -277,7 +286,7 @@ def _run_jobs(jobs: list[tuple], workers: int, policy: SugarPolicy, bar):
             yield _run_here(job, bar)
         return
     context = multiprocessing.get_context("spawn")  # a fork of a process with a simulator hangs
-    text_states = context.Queue()
+    text_states = text_states_queue(context)
     with _single_threaded_env(), ProcessPoolExecutor(
             workers - 1, mp_context=context, initializer=_init_worker,
             initargs=(str(policy.source), str(next(policy.parameters()).device), text_states)) as pool:

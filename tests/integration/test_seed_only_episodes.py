@@ -97,6 +97,19 @@ def test_a_spawned_worker_runs_on_the_handed_over_instruction_states_without_a_t
         torch.set_num_threads(threads)
 
 
+def test_text_states_that_no_worker_reads_do_not_keep_the_process_from_exiting():
+    import subprocess
+    import sys
+
+    code = ("import multiprocessing, numpy as np\n"
+            "from sugar_policy.bc.evaluate import text_states_queue\n"
+            "if __name__ == '__main__':\n"
+            "    queue = text_states_queue(multiprocessing.get_context('spawn'))\n"
+            "    queue.put({f'text {i}': np.zeros((16, 384), np.float32) for i in range(20)})\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+
+
 def test_episodes_are_taken_a_task_at_a_time_costliest_task_first():
     from sugar_policy.bc.evaluate import episode_order
 
