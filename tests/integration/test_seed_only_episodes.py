@@ -77,12 +77,13 @@ def test_a_spawned_worker_runs_on_the_handed_over_instruction_states_without_a_t
     task = "SugarReachTarget-v0"
     policy = SugarPolicy(PRESETS["cpu"], TextConfig(), EnvOptions(), (task,)).eval()
     policy = SugarPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
-    text_states = multiprocessing.get_context("spawn").Queue()
-    evaluate._hand_over_text_states(policy, [(task, 200, 0, False, None), (task, 201, 0, False, None)],
-                                    text_states, 1)
-    reference = evaluate_task(policy, task, 1, 200, [0])["results"][0]
+    text_states = evaluate.text_states_queue(multiprocessing.get_context("spawn"))
     saved = dict(evaluate._worker)
     try:
+        torch.set_num_threads(1)  # as every evaluating process runs the policy (and as the worker below will)
+        evaluate._hand_over_text_states(policy, [(task, 200, 0, False, None), (task, 201, 0, False, None)],
+                                        text_states, 1)
+        reference = evaluate_task(policy, task, 1, 200, [0])["results"][0]
         evaluate._init_worker(str(policy.source), "cpu", text_states)
         result = evaluate._episode_job(task, 200, 0, False, None)
         worker_encoder = evaluate._worker["policy"].text_encoder
@@ -91,7 +92,8 @@ def test_a_spawned_worker_runs_on_the_handed_over_instruction_states_without_a_t
     finally:
         for env in evaluate._worker.get("envs", {}).values():
             env.close()
-        evaluate._worker.pop("deferred").close()
+        if (deferred := evaluate._worker.pop("deferred", None)) is not None:  # absent if the start never ran
+            deferred.close()
         evaluate._worker.clear()
         evaluate._worker.update(saved)
         torch.set_num_threads(threads)
