@@ -165,25 +165,59 @@ def parameter_checksum(model: torch.nn.Module) -> float:
     return float(sum(p.detach().double().sum() * (i + 1) for i, p in enumerate(model.parameters())))
 
 
+@dataclass(frozen=True)
+class GroupRate:
+    """How one parameter trains relative to the run's schedule: its learning rate is ``scale`` times the scheduled
+    one, and it is held (lr 0, so no update and no weight decay) for the first ``hold_steps`` steps, after which its
+    own warm-up starts."""
+
+    scale: float = 1.0
+    hold_steps: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.scale > 0 and self.hold_steps >= 0):
+            raise ValueError(f"a group's lr scale must be > 0 and its hold >= 0 steps, got {self.scale}, "
+                             f"{self.hold_steps}")
+
+
 def build_optimizer(model: torch.nn.Module, config: OptimConfig, steps: int, device: torch.device,
-                    no_decay_names: frozenset[str] = frozenset()):
-    """AdamW (no decay on 1-d parameters and ``no_decay_names``) and its warm-up + cosine schedule."""
+                    no_decay_names: frozenset[str] = frozenset(),
+                    rate_of: Callable[[str], GroupRate] | None = None):
+    """AdamW (no decay on 1-d parameters and ``no_decay_names``) and its warm-up + cosine schedule.
+
+    ``rate_of(name)`` gives parameters their own ``GroupRate`` (default: all train alike); the groups are ordered by
+    (decay, rate) so a resumed run rebuilds the optimiser state's groups in the same order.
+    """
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
 
     def no_decay(name: str, parameter: torch.nn.Parameter) -> bool:
         return parameter.ndim < 2 or name in no_decay_names
 
-    groups = [{"params": [p for n, p in named if not no_decay(n, p)], "weight_decay": config.weight_decay},
-              {"params": [p for n, p in named if no_decay(n, p)], "weight_decay": 0.0}]
+    if rate_of is None:
+        groups = [{"params": [p for n, p in named if not no_decay(n, p)], "weight_decay": config.weight_decay},
+                  {"params": [p for n, p in named if no_decay(n, p)], "weight_decay": 0.0}]
+        rates = [GroupRate(), GroupRate()]
+    else:
+        keyed: dict[tuple[bool, GroupRate], list[torch.nn.Parameter]] = {}
+        for name, parameter in named:
+            keyed.setdefault((no_decay(name, parameter), rate_of(name)), []).append(parameter)
+        keys = sorted(keyed, key=lambda key: (key[0], key[1].scale, key[1].hold_steps))
+        groups = [{"params": keyed[key], "weight_decay": 0.0 if key[0] else config.weight_decay,
+                   "lr": config.lr * key[1].scale} for key in keys]
+        rates = [key[1] for key in keys]
     optimizer = torch.optim.AdamW(groups, lr=config.lr, fused=device.type in ("cpu", "cuda"))
 
-    def schedule(step: int) -> float:
-        if step < config.warmup_steps:
-            return (step + 1) / config.warmup_steps
-        progress = (step - config.warmup_steps) / max(1, steps - config.warmup_steps)
+    def schedule(step: int, hold: int = 0) -> float:
+        if step < hold:
+            return 0.0
+        if step - hold < config.warmup_steps:
+            return (step - hold + 1) / config.warmup_steps
+        start = hold + config.warmup_steps
+        progress = (step - start) / max(1, steps - start)
         return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
-    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    lambdas = [lambda step, hold=rate.hold_steps: schedule(step, hold) for rate in rates]
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambdas)
 
 
 def rng_state() -> dict:
@@ -215,7 +249,7 @@ class Trainer:
             save_model: Callable[[torch.nn.Module, Path, int], None], resume: bool = False,
             no_decay_names: frozenset[str] = frozenset(),
             on_checkpoint: Callable[[torch.nn.Module, int], dict[str, float]] | None = None,
-            find_unused_parameters: bool = False) -> Path:
+            find_unused_parameters: bool = False, rate_of: Callable[[str], GroupRate] | None = None) -> Path:
         """Seed, ``build()`` the dataset and model, train; returns the last checkpoint directory.
 
         ``save_model(model, directory, step)`` writes the model's part of a checkpoint; ``resume`` continues
@@ -229,13 +263,15 @@ class Trainer:
 
         ``on_checkpoint(model, step)``, on rank 0 after each checkpoint, returns validation metrics, written to
         ``validation.csv`` and TensorBoard. ``find_unused_parameters`` is DistributedDataParallel's (objectives
-        whose batches train different heads need it).
+        whose batches train different heads need it). ``rate_of(name)``, asked after ``build()``, gives a
+        parameter its own lr scale and hold (``build_optimizer``).
         """
         config, layout = self.config, self.layout
         seed_everything(config.seed)
         dataset, model = build()
         model = model.to(self.device)
-        optimizer, scheduler = build_optimizer(model, config.optim, config.steps, self.device, no_decay_names)
+        optimizer, scheduler = build_optimizer(model, config.optim, config.steps, self.device, no_decay_names,
+                                               rate_of)
         step = 0
         if resume:
             step = self._restore(model, optimizer, scheduler)

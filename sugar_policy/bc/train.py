@@ -8,6 +8,7 @@ metrics and TensorBoard events. ``resume=True`` continues a run from its latest 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Annotated
@@ -33,7 +34,7 @@ from sugar_policy.model.pretrained import (
 )
 from sugar_policy.model.text import build_text_encoder
 from sugar_policy.strict import reject_unknown_keys
-from sugar_policy.trainer import Trainer, TrainerConfig, init_distributed
+from sugar_policy.trainer import GroupRate, Trainer, TrainerConfig, init_distributed
 
 NO_DECAY = frozenset({"act_token", "prompt_pos", "text_pos", "open_embed.weight"})
 """Learned tokens and embeddings of the policy, which like biases and norms get no weight decay."""
@@ -67,6 +68,14 @@ class TrainConfig:
     init_lr_scale: float = 0.4
     """With ``init``, the run trains at this times the learning rate (SUGAR: 2e-5 pre-trained against 5e-5 from
     scratch); the lr it trains at is what ``config.json`` records."""
+    init_fresh_lr_scale: float | None = None
+    """With ``init``, the parameters that start fresh (those ``init_report.json`` does not list as ``loaded``: the
+    policy head, the [act] token and prompt positions) train at this times the recipe's learning rate, the loaded ones
+    at ``init_lr_scale`` times it (None: all at ``init_lr_scale``, as SUGAR)."""
+    init_hold_steps: int = 0
+    """With ``init``, the loaded parameters are held at their pre-trained values for this many steps while the fresh
+    ones train, then warm up and follow the cosine schedule (linear probing, then fine-tuning; 0 = off, as SUGAR).
+    Batch-norm running statistics are buffers, not parameters, and keep following the batches."""
     init_action_from_place: bool = False
     """With ``init`` from a pre-training with the place head (``--places-per-scene``), start the [act] token and the
     position head as that head (``load_place_head``), which finds a named point the way the policy finds its next
@@ -125,6 +134,14 @@ class TrainConfig:
             raise ValueError(f"drop_path must be in [0, 1), got {self.drop_path}")
         if not 0 < self.init_lr_scale <= 1:
             raise ValueError(f"init_lr_scale must be in (0, 1], got {self.init_lr_scale}")
+        if self.init is None and (self.init_fresh_lr_scale is not None or self.init_hold_steps):
+            raise ValueError("init_fresh_lr_scale and init_hold_steps need init (they set how the loaded weights and "
+                             "the fresh ones train)")
+        if self.init_fresh_lr_scale is not None and not 0 < self.init_fresh_lr_scale <= 10:
+            raise ValueError(f"init_fresh_lr_scale must be in (0, 10], got {self.init_fresh_lr_scale}")
+        if not 0 <= self.init_hold_steps < self.trainer.steps:
+            raise ValueError(f"init_hold_steps must be in [0, steps = {self.trainer.steps}), got "
+                             f"{self.init_hold_steps}")
         if not isinstance(self.init_action_from_place, bool):
             raise ValueError(f"init_action_from_place must be a bool, got {self.init_action_from_place!r}")
         if self.init_action_from_place and self.init is None:
@@ -310,15 +327,20 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         layout.root.mkdir(parents=True, exist_ok=True)
         save_run_config(layout, config, model_config, env_options)
 
+    loaded_names: set[str] = set()
+
     def build() -> tuple[KeystepDataset, SugarPolicy]:
         policy = SugarPolicy(model_config, config.text, env_options, config.tasks)
         policy.attach_text_encoder(text_encoder)
+        if config.init is not None and resume and has_own_rates(config):
+            loaded_names.update(json.loads((layout.root / INIT_REPORT).read_text())["loaded"])
         if config.init is not None and not resume:
             report = load_matching_parameters(policy, config.init, config.init_skip)
             if config.init_action_from_place:
                 report["from_place_head"] = load_place_head(policy, config.init)
+            loaded_names.update(report["loaded"])
             if rank == 0:
-                write_json_atomic(layout.root / "init_report.json", report)
+                write_json_atomic(layout.root / INIT_REPORT, report)
                 tqdm.write(f"init from {config.init}: {len(report['loaded'])} tensors loaded, "
                            f"{len(report['shape_mismatch'])} shape mismatches, "
                            f"{len(report['not_in_checkpoint'])} not in the checkpoint and "
@@ -331,5 +353,26 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
 
     objective = BehaviourCloning(config.offset_penalty, config.position_weight, config.heatmap_weight,
                                  config.heatmap_sigma)
-    return trainer.fit(build, PolicyBatch.collate, objective, save_model,
-                       resume=resume, no_decay_names=NO_DECAY)
+    return trainer.fit(build, PolicyBatch.collate, objective, save_model, resume=resume, no_decay_names=NO_DECAY,
+                       rate_of=init_rates(config, loaded_names) if has_own_rates(config) else None)
+
+
+INIT_REPORT = "init_report.json"
+"""What ``--init`` loaded, in the run directory (``load_matching_parameters``' report)."""
+
+
+def has_own_rates(config: TrainConfig) -> bool:
+    """Whether the loaded and the fresh parameters of a run with ``init`` train at different rates."""
+    return config.init is not None and (config.init_fresh_lr_scale is not None or config.init_hold_steps > 0)
+
+
+def init_rates(config: TrainConfig, loaded: set[str]) -> Callable[[str], GroupRate]:
+    """Per parameter name its ``GroupRate`` for a ``config`` already at ``init_lr_scale`` (``with_init_lr``): the
+    ``loaded`` ones held for ``init_hold_steps``, the fresh ones at ``init_fresh_lr_scale / init_lr_scale``."""
+    fresh_scale = (config.init_fresh_lr_scale or config.init_lr_scale) / config.init_lr_scale
+    pretrained, fresh = GroupRate(1.0, config.init_hold_steps), GroupRate(fresh_scale, 0)
+
+    def rate_of(name: str) -> GroupRate:
+        return pretrained if name in loaded else fresh
+
+    return rate_of

@@ -1,5 +1,6 @@
 """sugar-bc train / eval end to end on a tiny collection (CPU, seconds)."""
 
+import csv
 import json
 import shutil
 import subprocess
@@ -116,6 +117,28 @@ def test_the_action_head_can_start_as_the_shipped_place_head(demos, tmp_path):
     assert torch.allclose(policy.act_token, place_token, atol=1e-3)
     assert torch.allclose(policy.head[2].bias[OFFSET_ROWS], place_bias, atol=1e-3)
     assert (policy.act_token - place_token).abs().max() > 0  # and it trained
+
+
+def test_held_pretrained_weights_stay_while_the_fresh_head_trains_and_the_run_resumes(demos, tmp_path):
+    run = tmp_path / "held"
+    options = {"init": "sugar-cpu-places", "init_hold_steps": 4, "init_fresh_lr_scale": 1.0}
+    train(config(demos, run, **options))
+    start = SugarPolicy(PRESETS["cpu"])
+    load_matching_parameters(start, "sugar-cpu-places")
+    start, layout = start.state_dict(), RunLayout(run)
+    held, whole = weights(layout.step_dir(3)), weights(run)
+    parameters = {name for name, _ in SugarPolicy(PRESETS["cpu"]).named_parameters()}
+    loaded = set(json.loads((run / "init_report.json").read_text())["loaded"]) & parameters  # not batch-norm stats
+    assert len(loaded) > 100 and all(torch.equal(held[name], start[name]) for name in loaded)
+    assert not torch.equal(held["head.0.weight"], start["head.0.weight"])
+    assert not torch.equal(whole["encoder.blocks.0.attn.q.weight"], start["encoder.blocks.0.attn.q.weight"])
+    rows = list(csv.DictReader((run / "metrics.csv").read_text().splitlines()))
+    assert float(rows[0]["lr"]) == 0 and float(rows[-1]["lr"]) > 0  # the held group's lr is the one logged
+    shutil.rmtree(layout.step_dir(6))  # as if killed after step 3: the groups are rebuilt from init_report.json
+    layout.mark_latest(layout.step_dir(3))
+    train(config(demos, run, **options), resume=True)
+    resumed = weights(run)
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
 
 
 def test_a_trained_policy_runs_in_a_plain_gymnasium_loop(demos, tmp_path):
