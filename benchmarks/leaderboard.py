@@ -10,7 +10,9 @@ Arms: ``scratch`` (no init) and ``pretrained`` (``--pretrained``, the shipped ``
 ``--init [NAME=]RUN_OR_NAME`` adds one, and ``--init-skip NAME=PREFIX[,PREFIX...]`` leaves parts of its init
 fresh (``sugar-bc train --init-skip``); ``--side-tokenizer NAME`` gives arm ``NAME`` a second, fresh patch embedding
 (``sugar-bc train --side-tokenizer``); ``--action-from-place NAME`` starts arm ``NAME``'s [act] token and position
-head as its init's place head (``sugar-bc train --init-action-from-place``). Every arm trains with ``--recipe``
+head as its init's place head (``sugar-bc train --init-action-from-place``); ``--fresh-lr-scale NAME=S`` and
+``--hold-steps NAME=N`` set how arm ``NAME``'s fresh and loaded parameters train (``sugar-bc train
+--init-fresh-lr-scale``, ``--init-hold-steps``). Every arm trains with ``--recipe``
 (``multitask-cpu``) on ``--demos`` demos per task (variation 0, from seed ``--demo-seed``), for each of
 ``--seeds``; an arm with an init trains at the recipe's ``init_lr_scale`` times its learning rate, as SUGAR does,
 and the run config records it. Each trained policy is evaluated on ``--episodes`` scenes per task from seed
@@ -59,6 +61,8 @@ class Arm:
     skip: tuple[str, ...] = ()
     side_tokenizer: bool = False
     action_from_place: bool = False
+    fresh_lr_scale: float | None = None
+    hold_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,12 @@ class LeaderboardConfig:
     action_from_place: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
     """Arms, by name, whose [act] token and position head start as their init's place head
     (``sugar-bc train --init-action-from-place``); one flag per arm."""
+    fresh_lr_scale: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """``NAME=S``: arm ``NAME`` trains its fresh parameters at S times the recipe's learning rate
+    (``sugar-bc train --init-fresh-lr-scale``); one flag per arm."""
+    hold_steps: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """``NAME=N``: arm ``NAME`` holds its loaded weights for the first N steps while its fresh ones train
+    (``sugar-bc train --init-hold-steps``); one flag per arm."""
     tasks: tuple[str, ...] | None = None
     """Tasks (default: every registered task; ``--quick``: two)."""
     demos: int = 10
@@ -173,8 +183,12 @@ class LeaderboardConfig:
         if unknown:
             raise ValueError(f"action_from_place names {sorted(unknown)}, which are no arm with an init "
                              f"({[arm.name for arm in arms[1:]]})")
+        with_init = {arm.name for arm in arms if arm.init is not None}
+        fresh_lr = named_values(self.fresh_lr_scale, "fresh_lr_scale", float, with_init)
+        hold = named_values(self.hold_steps, "hold_steps", int, with_init)
         return [replace(arm, side_tokenizer=arm.name in self.side_tokenizer,
-                        action_from_place=arm.name in self.action_from_place) for arm in arms]
+                        action_from_place=arm.name in self.action_from_place,
+                        fresh_lr_scale=fresh_lr.get(arm.name), hold_steps=hold.get(arm.name, 0)) for arm in arms]
 
     def task_list(self) -> tuple[str, ...]:
         import sugar_envs
@@ -200,10 +214,27 @@ class LeaderboardConfig:
         return max(1, len(os.sched_getaffinity(0)) // max(1, min(self.parallel, pending)))
 
 
+def named_values(entries: tuple[str, ...], option: str, cast, arms: set[str]) -> dict:
+    """``NAME=VALUE`` entries of ``option`` as {arm name: cast(VALUE)}; one per arm, each naming one of ``arms``."""
+    values = {}
+    for entry in entries:
+        name, _, value = entry.partition("=")
+        if not name or not value or name in values:
+            raise ValueError(f"{option} entries must be NAME=VALUE with one entry per arm, got {entries}")
+        if name not in arms:
+            raise ValueError(f"{option} names {name!r}, which is no arm with an init ({sorted(arms)})")
+        try:
+            values[name] = cast(value)
+        except ValueError:
+            raise ValueError(f"{option}: {value!r} of arm {name!r} is not a {cast.__name__}") from None
+    return values
+
+
 def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], arm: Arm, seed: int, run_dir: Path, demos: Path):
     overrides = {"tasks": tasks, "out": str(run_dir), "data": str(demos), "demos": config.demos, "init": arm.init,
                  "init_skip": arm.skip, "side_tokenizer": arm.side_tokenizer,
-                 "init_action_from_place": arm.action_from_place}
+                 "init_action_from_place": arm.action_from_place, "init_fresh_lr_scale": arm.fresh_lr_scale,
+                 "init_hold_steps": arm.hold_steps}
     base = recipe_config(config.recipe, **overrides)
     trainer = base.trainer
     changes = {"seed": seed}
@@ -284,7 +315,9 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
     starts = [f"{arm.name}: " + ("no init" if arm.init is None else arm.init)
               + (f" without {', '.join(arm.skip)}" if arm.skip else "")
               + (" with a side tokenizer" if arm.side_tokenizer else "")
-              + (" with its place head as the action head" if arm.action_from_place else "") for arm in board_arms]
+              + (" with its place head as the action head" if arm.action_from_place else "")
+              + (f", fresh parameters at {arm.fresh_lr_scale}x the recipe's lr" if arm.fresh_lr_scale else "")
+              + (f", loaded weights held for {arm.hold_steps} steps" if arm.hold_steps else "") for arm in board_arms]
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
              f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
              "Arms (the weights each starts from): " + "; ".join(starts) + ".", "",

@@ -183,6 +183,29 @@ def test_an_arm_can_start_its_action_head_as_its_inits_place_head(tmp_path):
     assert not (tmp_path / "none").exists()  # refused before any demo is collected
 
 
+def test_an_arm_can_train_its_fresh_and_loaded_parameters_at_their_own_rates(tmp_path):
+    import tyro
+
+    from benchmarks.leaderboard import Arm, run_config
+
+    config = tyro.cli(LeaderboardConfig, args=["--pretrained", "None", "--init", "lp=sugar-cpu-places",
+                                               "--fresh-lr-scale", "lp=1.0", "--hold-steps", "lp=1500",
+                                               "--tasks", *TASKS])
+    assert config.arms() == [Arm("scratch", None), Arm("lp", "sugar-cpu-places", fresh_lr_scale=1.0, hold_steps=1500)]
+    runs = [run_config(config, TASKS, arm, 0, tmp_path / "run", tmp_path / "demos") for arm in config.arms()]
+    assert [(run.init_fresh_lr_scale, run.init_hold_steps) for run in runs] == [(None, 0), (1.0, 1500)]
+    rows = [{"arm": arm.name, "seed": 0, "task": task, "successes": 1, "episodes": 2, "train_steps": 5,
+             "recipe": {"trainer": {"steps": 5}}} for arm in config.arms() for task in TASKS]
+    assert ("lp: sugar-cpu-places, fresh parameters at 1.0x the recipe's lr, loaded weights held for 1500 steps"
+            in markdown(rows, config.arms(), (0,), TASKS, {}, config))
+    with pytest.raises(ValueError, match="no arm with an init"):
+        LeaderboardConfig(tasks=TASKS, pretrained=None, hold_steps=("scratch=10",)).arms()
+    with pytest.raises(ValueError, match="one entry per arm"):
+        LeaderboardConfig(tasks=TASKS, hold_steps=("pretrained=10", "pretrained=20")).arms()
+    with pytest.raises(ValueError, match="is not a float"):
+        LeaderboardConfig(tasks=TASKS, fresh_lr_scale=("pretrained=fast",)).arms()
+
+
 def test_repeated_init_flags_add_arms_instead_of_replacing_each_other():
     import tyro
 
