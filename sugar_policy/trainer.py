@@ -193,18 +193,15 @@ def build_optimizer(model: torch.nn.Module, config: OptimConfig, steps: int, dev
     def no_decay(name: str, parameter: torch.nn.Parameter) -> bool:
         return parameter.ndim < 2 or name in no_decay_names
 
-    if rate_of is None:
-        groups = [{"params": [p for n, p in named if not no_decay(n, p)], "weight_decay": config.weight_decay},
-                  {"params": [p for n, p in named if no_decay(n, p)], "weight_decay": 0.0}]
-        rates = [GroupRate(), GroupRate()]
-    else:
-        keyed: dict[tuple[bool, GroupRate], list[torch.nn.Parameter]] = {}
-        for name, parameter in named:
-            keyed.setdefault((no_decay(name, parameter), rate_of(name)), []).append(parameter)
-        keys = sorted(keyed, key=lambda key: (key[0], key[1].scale, key[1].hold_steps))
-        groups = [{"params": keyed[key], "weight_decay": 0.0 if key[0] else config.weight_decay,
-                   "lr": config.lr * key[1].scale} for key in keys]
-        rates = [key[1] for key in keys]
+    keyed: dict[tuple[bool, GroupRate], list[torch.nn.Parameter]] = {}
+    for name, parameter in named:
+        rate = GroupRate() if rate_of is None else rate_of(name)
+        keyed.setdefault((no_decay(name, parameter), rate), []).append(parameter)
+    # without rate_of: the decayed parameters, then the others, in model order
+    keys = sorted(keyed, key=lambda key: (key[0], key[1].scale, key[1].hold_steps))
+    groups = [{"params": keyed[key], "weight_decay": 0.0 if key[0] else config.weight_decay,
+               "lr": config.lr * key[1].scale} for key in keys]
+    rates = [key[1] for key in keys]
     optimizer = torch.optim.AdamW(groups, lr=config.lr, fused=device.type in ("cpu", "cuda"))
 
     def schedule(step: int, hold: int = 0) -> float:

@@ -332,7 +332,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     def build() -> tuple[KeystepDataset, SugarPolicy]:
         policy = SugarPolicy(model_config, config.text, env_options, config.tasks)
         policy.attach_text_encoder(text_encoder)
-        if config.init is not None and resume and has_own_rates(config):
+        if resume and has_own_rates(config):
             loaded_names.update(json.loads((layout.root / INIT_REPORT).read_text())["loaded"])
         if config.init is not None and not resume:
             report = load_matching_parameters(policy, config.init, config.init_skip)
