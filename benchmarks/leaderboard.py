@@ -150,43 +150,26 @@ class LeaderboardConfig:
         if len(set(names)) != len(names):
             raise ValueError(f"arm names must be distinct, got {names}")
 
-    def skips(self) -> dict[str, tuple[str, ...]]:
-        """``init_skip`` as {arm name: prefixes}, checked against the arms that have an init."""
-        skips = {}
-        for entry in self.init_skip:
-            name, _, prefixes = entry.partition("=")
-            skip = tuple(p for p in prefixes.split(",") if p)
-            if not name or not skip or name in skips:
-                raise ValueError(f"init_skip entries must be NAME=PREFIX[,PREFIX...] with one entry per arm, "
-                                 f"got {self.init_skip}")
-            skips[name] = skip
-        return skips
-
     def arms(self) -> list[Arm]:
         """Every arm, scratch first."""
-        skips = self.skips()
         arms = [Arm("scratch", None)]
         if self.pretrained is not None:
-            arms.append(Arm("pretrained", self.pretrained, skips.get("pretrained", ())))
+            arms.append(Arm("pretrained", self.pretrained))
         for entry in self.init:
             name, _, source = entry.rpartition("=")
-            name = name or Path(source).name
-            arms.append(Arm(name, source, skips.get(name, ())))
-        unknown = set(skips) - {arm.name for arm in arms if arm.init is not None}
-        if unknown:
-            raise ValueError(f"init_skip names {sorted(unknown)}, which are no arm with an init "
-                             f"({[arm.name for arm in arms[1:]]})")
+            arms.append(Arm(name or Path(source).name, source))
         unknown = set(self.side_tokenizer) - {arm.name for arm in arms}
         if unknown:
             raise ValueError(f"side_tokenizer names {sorted(unknown)}, which are no arm ({[a.name for a in arms]})")
-        unknown = set(self.action_from_place) - {arm.name for arm in arms if arm.init is not None}
+        with_init = {arm.name for arm in arms if arm.init is not None}
+        unknown = set(self.action_from_place) - with_init
         if unknown:
             raise ValueError(f"action_from_place names {sorted(unknown)}, which are no arm with an init "
                              f"({[arm.name for arm in arms[1:]]})")
-        with_init = {arm.name for arm in arms if arm.init is not None}
+        skips = named_values(self.init_skip, "init_skip", prefix_list, with_init)
         fresh_lr = named_values(self.fresh_lr_scale, "fresh_lr_scale", float, with_init)
         hold = named_values(self.hold_steps, "hold_steps", int, with_init)
-        return [replace(arm, side_tokenizer=arm.name in self.side_tokenizer,
+        return [replace(arm, skip=skips.get(arm.name, ()), side_tokenizer=arm.name in self.side_tokenizer,
                         action_from_place=arm.name in self.action_from_place,
                         fresh_lr_scale=fresh_lr.get(arm.name), hold_steps=hold.get(arm.name, 0)) for arm in arms]
 
@@ -228,6 +211,14 @@ def named_values(entries: tuple[str, ...], option: str, cast, arms: set[str]) ->
         except ValueError:
             raise ValueError(f"{option}: {value!r} of arm {name!r} is not a {cast.__name__}") from None
     return values
+
+
+def prefix_list(value: str) -> tuple[str, ...]:
+    """``PREFIX[,PREFIX...]`` as a tuple of prefixes."""
+    prefixes = tuple(p for p in value.split(",") if p)
+    if not prefixes:
+        raise ValueError(value)
+    return prefixes
 
 
 def run_config(config: LeaderboardConfig, tasks: tuple[str, ...], arm: Arm, seed: int, run_dir: Path, demos: Path):
