@@ -8,28 +8,37 @@ import pytest
 from sugar_policy.bc.evaluate import _Feeder, _JobQueue
 
 
-class CountingPool:
-    """Runs each submitted job on a thread after a short delay, recording how many were outstanding."""
+class GatedPool:
+    """Finishes a job (the oldest, on a timer thread) only after ``limit`` are outstanding, and every job once
+    ``total`` were submitted. A feeder that keeps ``limit`` in flight then waits, so the most outstanding at once is
+    ``limit`` however slow the machine; one that submits fewer never sees a job finish, and one that submits more
+    gets past ``limit`` before the timer fires."""
 
-    def __init__(self):
-        self.outstanding, self.most, self.lock = 0, 0, threading.Lock()
+    def __init__(self, limit: int, total: int):
+        self.limit, self.total = limit, total
+        self.outstanding: list = []
+        self.submitted, self.most, self.lock = 0, 0, threading.Lock()
 
     def submit(self, function, job):
         future = Future()
         with self.lock:
-            self.outstanding += 1
-            self.most = max(self.most, self.outstanding)
+            self.outstanding.append((future, function, job))
+            self.submitted += 1
+            self.most = max(self.most, len(self.outstanding))
+            every = self.submitted == self.total
+            if every or len(self.outstanding) >= self.limit:
+                threading.Timer(0.02, self._finish, args=(every,)).start()
+        return future
 
-        def finish():
-            with self.lock:
-                self.outstanding -= 1
+    def _finish(self, every: bool):
+        with self.lock:
+            count = len(self.outstanding) if every else 1
+            ready, self.outstanding = self.outstanding[:count], self.outstanding[count:]
+        for future, function, job in ready:
             try:
                 future.set_result(function(job))
             except RuntimeError as error:
                 future.set_exception(error)
-
-        threading.Timer(0.005, finish).start()
-        return future
 
 
 class Bar:
@@ -46,7 +55,7 @@ def test_the_feeder_keeps_its_share_of_episodes_in_flight_and_returns_every_resu
 
     monkeypatch.setattr(evaluate, "_keyed_episode_job", lambda job: (job[:2], {"seed": job[1]}))
     jobs = [("A", seed, 0, False, None) for seed in range(12)]
-    pool, bar = CountingPool(), Bar()
+    pool, bar = GatedPool(in_flight, len(jobs)), Bar()
     feeder = _Feeder(pool, _JobQueue(jobs), in_flight, bar)
     feeder.start()
     feeder.join(timeout=30)
@@ -63,7 +72,7 @@ def test_the_feeder_stops_handing_out_episodes_after_an_error(monkeypatch):
 
     monkeypatch.setattr(evaluate, "_keyed_episode_job", job_that_fails)
     queue = _JobQueue([("A", seed, 0, False, None) for seed in range(10)])
-    feeder = _Feeder(CountingPool(), queue, 2, Bar())
+    feeder = _Feeder(GatedPool(2, 10), queue, 2, Bar())
     feeder.start()
     feeder.join(timeout=30)
     assert isinstance(feeder.error, RuntimeError) and queue.take() is None
