@@ -107,8 +107,8 @@ class LeaderboardConfig:
     """Seed of the first evaluation episode (the protocol's test scenes)."""
     select_checkpoints: int = 0
     """Checkpoint selection as the protocol does: each run's last N checkpoints are scored on validation episodes
-    and the best is tested (0: the last checkpoint is tested). Off by default: on 2 cores each candidate costs
-    about as much as a tenth of the test episodes."""
+    and the best is tested (0: the last checkpoint is tested). Off by default: each candidate costs as many episodes
+    as ``select_episodes`` (20) per task, 40% of the default test's 50."""
     select_seed: int = 100
     """Seed of the first validation episode (the protocol's: 100)."""
     select_episodes: int = 20
@@ -311,9 +311,15 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
               + (f", loaded weights held for {arm.hold_steps} steps" if arm.hold_steps else "") for arm in board_arms]
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
              f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
-             "Arms (the weights each starts from): " + "; ".join(starts) + ".", "",
-             header, "|---|---|" + "---|" * len(tasks)]
+             "Arms (the weights each starts from): " + "; ".join(starts) + ".", ""]
     arms = [arm.name for arm in board_arms]
+    if config.select_checkpoints:
+        tested = {(r["arm"], r["seed"]): Path(r["checkpoint"]).name for r in rows}
+        lines += [f"Tested checkpoints, each run's best of its last {config.select_checkpoints} by mean success on "
+                  f"{config.select_episodes} validation episodes per task from seed {config.select_seed}: "
+                  + "; ".join(f"{arm} " + ", ".join(f"seed {s} {tested[(arm, s)]}" for s in seeds) for arm in arms)
+                  + ".", ""]
+    lines += [header, "|---|---|" + "---|" * len(tasks)]
     for arm in arms:
         per_task = [[rate[(arm, s, t)] for s in seeds] for t in tasks]
         means = [float(np.mean([rate[(arm, s, t)] for t in tasks])) for s in seeds]

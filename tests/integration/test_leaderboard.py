@@ -2,6 +2,7 @@
 results.json, leaderboard.md, leaderboard.png), a re-run that retrains nothing, and a refused change of recipe."""
 
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -106,7 +107,6 @@ def test_unfinished_runs_train_side_by_side_after_the_finished_ones(tmp_path):
 
 
 def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes(tmp_path):
-    from dataclasses import replace
 
     from benchmarks.bc_runs import SELECTION_FILE, ensure_demos, select_checkpoint, train_run
     from sugar_policy.bc.train import recipe_config
@@ -125,6 +125,19 @@ def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes
     assert report["seeds"] == [100, 101] and report["checkpoint"] == str(best)
     with pytest.raises(ValueError, match="overlap"):
         LeaderboardConfig(select_checkpoints=2, select_seed=190, select_episodes=20)
+
+
+def test_the_table_names_the_checkpoints_that_selection_tested():
+    config = LeaderboardConfig(tasks=TASKS, pretrained=None, seeds=(0, 1), select_checkpoints=10)
+    step = {0: "step_0012000", 1: "step_0015000"}
+    rows = [{"arm": "scratch", "seed": seed, "task": task, "successes": 1, "episodes": 2, "train_steps": 5,
+             "checkpoint": f"/board/runs/scratch/seed_{seed}/run/checkpoints/{step[seed]}",
+             "recipe": {"trainer": {"steps": 5}}} for seed in (0, 1) for task in TASKS]
+    table = markdown(rows, config.arms(), (0, 1), TASKS, {}, config)
+    assert ("best of its last 10 by mean success on 20 validation episodes per task from seed 100: scratch seed 0 "
+            "step_0012000, seed 1 step_0015000.") in table
+    unselected = markdown(rows, config.arms(), (0, 1), TASKS, {}, replace(config, select_checkpoints=0))
+    assert "Tested checkpoints" not in unselected and "| scratch |" in unselected
 
 
 def test_an_arm_can_leave_parts_of_its_init_fresh(tmp_path):
