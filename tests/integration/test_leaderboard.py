@@ -107,7 +107,6 @@ def test_unfinished_runs_train_side_by_side_after_the_finished_ones(tmp_path):
 
 
 def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes(tmp_path):
-
     from benchmarks.bc_runs import SELECTION_FILE, ensure_demos, select_checkpoint, train_run
     from sugar_policy.bc.train import recipe_config
 
