@@ -8,6 +8,7 @@ import json
 import multiprocessing
 import time
 from dataclasses import replace
+from fractions import Fraction
 from pathlib import Path
 
 from sugar_envs.files import write_json_atomic
@@ -131,10 +132,11 @@ def select_checkpoint(run_dir: Path, tasks: list[str], candidates: int, episodes
     for checkpoint in checkpoints:
         reports = evaluate_run(run_dir, tasks, episodes, seed, workers, checkpoint=checkpoint,
                                out=root / checkpoint.name)
-        scores[checkpoint.name] = sum(r["successes"] / r["episodes"] for r in reports.values()) / len(tasks)
+        # exact, so that a tie is a tie: summed as floats, 0.76 can come out as 0.7599999999999999
+        scores[checkpoint.name] = sum(Fraction(r["successes"], r["episodes"]) for r in reports.values()) / len(tasks)
     best = max(checkpoints, key=lambda c: (scores[c.name], c.name))
-    write_json_atomic(root / SELECTION_FILE, {"seed": seed, "episodes": episodes, "mean_success": scores,
-                                              "selected": best.name})
+    write_json_atomic(root / SELECTION_FILE, {"seed": seed, "episodes": episodes, "selected": best.name,
+                                              "mean_success": {name: float(v) for name, v in scores.items()}})
     return best
 
 

@@ -126,6 +126,24 @@ def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes
         LeaderboardConfig(select_checkpoints=2, select_seed=190, select_episodes=20)
 
 
+def test_a_tie_in_selection_goes_to_the_later_checkpoint(tmp_path, monkeypatch):
+    import benchmarks.bc_runs as bc_runs
+
+    # a real board's tie: both sum to 152 of 200, but as floats the first mean is 0.76 and the second 0.7599999999999999
+    counts = {"step_0010500": [20, 19, 20, 12, 15, 16, 2, 20, 8, 20],
+              "step_0015000": [20, 20, 20, 16, 12, 17, 1, 19, 7, 20]}
+    tasks = [f"task{i}" for i in range(10)]
+    monkeypatch.setattr(bc_runs, "RunLayout", lambda run_dir: type(
+        "Layout", (), {"intact_checkpoints": lambda self: [run_dir / "checkpoints" / name for name in counts]})())
+    monkeypatch.setattr(bc_runs, "evaluate_run", lambda run_dir, tasks, episodes, seed, workers, checkpoint, out: {
+        task: {"successes": n, "episodes": 20} for task, n in zip(tasks, counts[checkpoint.name], strict=True)})
+    best = bc_runs.select_checkpoint(tmp_path / "run", tasks, 2, episodes=20, seed=100)
+    assert best.name == "step_0015000"
+    selection = json.loads((tmp_path / "selection" / bc_runs.SELECTION_FILE).read_text())
+    assert selection["selected"] == "step_0015000"
+    assert selection["mean_success"] == {"step_0010500": 0.76, "step_0015000": 0.76}
+
+
 def test_the_table_names_the_checkpoints_that_selection_tested():
     config = LeaderboardConfig(tasks=TASKS, pretrained=None, seeds=(0, 1), select_checkpoints=10)
     step = {0: "step_0012000", 1: "step_0015000"}
