@@ -36,7 +36,15 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from benchmarks.bc_runs import ensure_demos, evaluate_run, heldout_run, is_trained, select_checkpoint, train_runs
+from benchmarks.bc_runs import (
+    SELECTION_FILE,
+    ensure_demos,
+    evaluate_run,
+    heldout_run,
+    is_trained,
+    select_checkpoint,
+    train_runs,
+)
 from sugar_envs.files import write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, check_init_skip, recipe_config
@@ -384,6 +392,37 @@ def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple
     tmp.replace(path)
 
 
+def plot_selection(out: Path, arms: list[str], seeds: tuple[int, ...], path: Path) -> None:
+    """Each run's validation success per candidate checkpoint (a colour per arm, a line style per seed), with the
+    selected checkpoint marked: how far apart the candidates are, and whether the choice is more than noise."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(7, 4))
+    for i, arm in enumerate(arms):
+        colour = f"C{i}"
+        for j, seed in enumerate(seeds):
+            selection = json.loads((run_root(out, arm, seed) / "selection" / SELECTION_FILE).read_text())
+            steps = sorted(selection["mean_success"], key=lambda name: int(name.split("_")[-1]))
+            x = [int(name.split("_")[-1]) for name in steps]
+            y = [100 * selection["mean_success"][name] for name in steps]
+            axis.plot(x, y, color=colour, alpha=0.7, marker=".", linestyle=("-", "--", ":", "-.")[j % 4],
+                      label=f"{arm} seed {seed}")
+            chosen = steps.index(selection["selected"])
+            axis.plot(x[chosen], y[chosen], color=colour, marker="*", markersize=14, linestyle="none")
+    axis.set_xlabel("training step of the candidate checkpoint (★ selected)")
+    axis.set_ylabel("validation success (%), mean over tasks")
+    axis.legend(fontsize=7, ncol=2)
+    axis.grid(alpha=0.3)
+    figure.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+    tmp.replace(path)
+
+
 def run_root(out: Path, name: str, seed: int) -> Path:
     return out / "runs" / name / f"seed_{seed}"
 
@@ -454,8 +493,12 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     tmp.write_text(text)
     tmp.replace(out / "leaderboard.md")
     plot(rows, names, seeds, tasks, out / "leaderboard.png")
+    written = [out / "results.json", out / "leaderboard.md", out / "leaderboard.png"]
+    if config.select_checkpoints:
+        plot_selection(out, names, seeds, out / "selection.png")
+        written.append(out / "selection.png")
     print(text)
-    print(f"wrote {out / 'results.json'}, {out / 'leaderboard.md'}, {out / 'leaderboard.png'}")
+    print("wrote " + ", ".join(str(path) for path in written))
     return results
 
 

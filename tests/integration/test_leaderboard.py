@@ -144,6 +144,24 @@ def test_a_tie_in_selection_goes_to_the_later_checkpoint(tmp_path, monkeypatch):
     assert selection["mean_success"] == {"step_0010500": 0.76, "step_0015000": 0.76}
 
 
+def test_the_selection_plot_marks_each_runs_choice(tmp_path):
+    from benchmarks.bc_runs import SELECTION_FILE
+    from benchmarks.leaderboard import plot_selection, run_root
+
+    for arm in ("scratch", "pretrained"):
+        for seed in (0, 1):
+            root = run_root(tmp_path, arm, seed) / "selection"
+            root.mkdir(parents=True)
+            (root / SELECTION_FILE).write_text(json.dumps({"selected": "step_0000010", "mean_success": {
+                "step_0000010": 0.5 + 0.1 * seed, "step_0000005": 0.4}}))
+    plot_selection(tmp_path, ["scratch", "pretrained"], (0, 1), tmp_path / "selection.png")
+    assert (tmp_path / "selection.png").stat().st_size > 1000
+    (run_root(tmp_path, "pretrained", 1) / "selection" / SELECTION_FILE).unlink()
+    with pytest.raises(FileNotFoundError):  # a run without a selection is an error, not a missing line
+        plot_selection(tmp_path, ["scratch", "pretrained"], (0, 1), tmp_path / "other.png")
+    assert not (tmp_path / "other.png").exists()
+
+
 def test_the_table_names_the_checkpoints_that_selection_tested():
     config = LeaderboardConfig(tasks=TASKS, pretrained=None, seeds=(0, 1), select_checkpoints=10)
     step = {0: "step_0012000", 1: "step_0015000"}
