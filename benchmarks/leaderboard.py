@@ -364,6 +364,17 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
     return "\n".join(lines) + "\n"
 
 
+def save_figure(figure, path: Path) -> None:
+    """Write ``figure`` to ``path`` atomically (a half-written PNG never replaces a good one) and close it."""
+    import matplotlib.pyplot as plt
+
+    figure.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+    tmp.replace(path)
+
+
 def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...], path: Path) -> None:
     import matplotlib
 
@@ -385,11 +396,7 @@ def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple
     axis.set_ylim(0, 105)
     axis.legend(fontsize=8)
     axis.grid(axis="y", alpha=0.3)
-    figure.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=100)
-    plt.close(figure)
-    tmp.replace(path)
+    save_figure(figure, path)
 
 
 def plot_selection(out: Path, arms: list[str], seeds: tuple[int, ...], path: Path) -> None:
@@ -400,11 +407,13 @@ def plot_selection(out: Path, arms: list[str], seeds: tuple[int, ...], path: Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    selections = {(arm, seed): json.loads((run_root(out, arm, seed) / "selection" / SELECTION_FILE).read_text())
+                  for arm in arms for seed in seeds}  # all read before a figure is opened
     figure, axis = plt.subplots(figsize=(7, 4))
     for i, arm in enumerate(arms):
         colour = f"C{i}"
         for j, seed in enumerate(seeds):
-            selection = json.loads((run_root(out, arm, seed) / "selection" / SELECTION_FILE).read_text())
+            selection = selections[(arm, seed)]
             steps = sorted(selection["mean_success"], key=lambda name: int(name.split("_")[-1]))
             x = [int(name.split("_")[-1]) for name in steps]
             y = [100 * selection["mean_success"][name] for name in steps]
@@ -416,11 +425,7 @@ def plot_selection(out: Path, arms: list[str], seeds: tuple[int, ...], path: Pat
     axis.set_ylabel("validation success (%), mean over tasks")
     axis.legend(fontsize=7, ncol=2)
     axis.grid(alpha=0.3)
-    figure.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=100)
-    plt.close(figure)
-    tmp.replace(path)
+    save_figure(figure, path)
 
 
 def run_root(out: Path, name: str, seed: int) -> Path:
