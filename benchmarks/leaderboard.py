@@ -45,7 +45,7 @@ from benchmarks.bc_runs import (
     select_checkpoint,
     train_runs,
 )
-from sugar_envs.files import write_json_atomic
+from sugar_envs.files import save_figure_atomic, write_json_atomic
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, check_init_skip, recipe_config
 from sugar_policy.model.pretrained import require_place_head
@@ -364,17 +364,6 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
     return "\n".join(lines) + "\n"
 
 
-def save_figure(figure, path: Path) -> None:
-    """Write ``figure`` to ``path`` atomically (a half-written PNG never replaces a good one) and close it."""
-    import matplotlib.pyplot as plt
-
-    figure.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=100)
-    plt.close(figure)
-    tmp.replace(path)
-
-
 def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...], path: Path) -> None:
     import matplotlib
 
@@ -396,7 +385,8 @@ def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple
     axis.set_ylim(0, 105)
     axis.legend(fontsize=8)
     axis.grid(axis="y", alpha=0.3)
-    save_figure(figure, path)
+    figure.tight_layout()
+    save_figure_atomic(figure, path, dpi=100)
 
 
 def plot_selection(out: Path, arms: list[str], seeds: tuple[int, ...], path: Path) -> None:
@@ -425,7 +415,8 @@ def plot_selection(out: Path, arms: list[str], seeds: tuple[int, ...], path: Pat
     axis.set_ylabel("validation success (%), mean over tasks")
     axis.legend(fontsize=7, ncol=2)
     axis.grid(alpha=0.3)
-    save_figure(figure, path)
+    figure.tight_layout()
+    save_figure_atomic(figure, path, dpi=100)
 
 
 def run_root(out: Path, name: str, seed: int) -> Path:

@@ -14,3 +14,15 @@ def write_json_atomic(path: str | Path, payload) -> Path:
     tmp.write_text(json.dumps(payload, indent=2))
     tmp.replace(path)
     return path
+
+
+def save_figure_atomic(figure, path: Path, dpi: int) -> Path:
+    """Save the matplotlib ``figure`` as ``path`` through a temporary file and a rename (a half-written PNG never
+    replaces a good one), then close it."""
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    figure.savefig(tmp, dpi=dpi)
+    plt.close(figure)
+    tmp.replace(path)
+    return path

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sugar_envs.files import save_figure_atomic
+
 
 def _draw_cloud(ax, pointcloud: np.ndarray, elev: float, azim: float, title: str) -> None:
     xyz, rgb = pointcloud[:, :3], np.clip(pointcloud[:, 3:6], 0, 1)
@@ -46,8 +48,4 @@ def save_task_overview(rows: list[dict], path: str | Path) -> Path:
         _draw_cloud(fig.add_subplot(len(rows), 5, r * 5 + 5, projection="3d"), row["pointcloud"], 80, 180,
                     "fused cloud (top view)")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure_atomic(fig, path, dpi=110)

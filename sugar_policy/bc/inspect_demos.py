@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 from transforms3d.quaternions import quat2mat
 
+from sugar_envs.files import save_figure_atomic
 from sugar_policy.bc.demo_format import DemoFile, Episode, pending_parts
 
 GRIPPER_DRAW_LENGTH = 0.06
@@ -72,8 +73,4 @@ def render_episode(episode: Episode, path: str | Path, title: str) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure_atomic(fig, path, dpi=100)
