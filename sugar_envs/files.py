@@ -22,7 +22,10 @@ def save_figure_atomic(figure, path: Path, dpi: int) -> Path:
     import matplotlib.pyplot as plt
 
     tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=dpi)
-    plt.close(figure)
-    tmp.replace(path)
+    try:
+        figure.savefig(tmp, dpi=dpi)
+        tmp.replace(path)
+    finally:
+        plt.close(figure)
+        tmp.unlink(missing_ok=True)
     return path
