@@ -424,10 +424,12 @@ def run_root(out: Path, name: str, seed: int) -> Path:
 
 
 def training_batches(jobs: list[tuple[Arm, int]], out: Path, parallel: int) -> list[list[tuple[Arm, int]]]:
-    """``(arm, seed)`` jobs in batches of ``parallel`` trained side by side: finished runs first, so that the
-    unfinished ones (an arm added to a finished board, say) share batches rather than each train alone."""
-    ordered = sorted(jobs, key=lambda job: not is_trained(run_root(out, job[0].name, job[1])))
-    return [ordered[i:i + parallel] for i in range(0, len(ordered), parallel)]
+    """``(arm, seed)`` jobs in batches of ``parallel`` trained side by side: the finished runs first, then the
+    unfinished ones batched among themselves, so that those (an arm added to a finished board, say) share batches
+    rather than each train alone beside a finished run."""
+    finished = [job for job in jobs if is_trained(run_root(out, job[0].name, job[1]))]
+    unfinished = [job for job in jobs if job not in finished]
+    return [group[i:i + parallel] for group in (finished, unfinished) for i in range(0, len(group), parallel)]
 
 
 def run_leaderboard(config: LeaderboardConfig) -> dict:

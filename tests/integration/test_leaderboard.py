@@ -104,6 +104,10 @@ def test_unfinished_runs_train_side_by_side_after_the_finished_ones(tmp_path):
     assert sorted((arm.name, seed) for batch in batches for arm, seed in batch) == sorted(
         (arm.name, seed) for arm, seed in jobs)
     assert training_batches(jobs, tmp_path / "empty", 2)[0] == jobs[:2]  # a new board keeps a seed's arms together
+    (run_root(tmp_path, "added", 0) / TRAIN_REPORT).parent.mkdir(parents=True)
+    (run_root(tmp_path, "added", 0) / TRAIN_REPORT).write_text("{}")
+    more = [(Arm("late", None), seed) for seed in (0, 1)]  # five finished: the new arm's two runs still pair
+    assert training_batches([job for job in jobs if job != (arms["added"], 1)] + more, tmp_path, 2)[-1] == more
 
 
 def test_checkpoint_selection_scores_the_last_checkpoints_on_validation_episodes(tmp_path):
