@@ -1,7 +1,8 @@
 """Slide block to target.
 
 **Task description:** push the block across the table onto the green target square with the closed gripper.
-The target is a flat visual-only patch on the table (no collision), so the observation keeps the table points.
+The target is a visual-only pad on the table (no collision), thick enough (``TARGET_THICKNESS``) that its top
+stays above the table cut, so the observation drops the table as every other task does.
 
 **Instructions:** "slide the block to target" / "slide the block onto the target" / "push the block until it is
 sitting on top of the target" / "slide the block towards the green target" / "cover the target with the block
@@ -36,7 +37,10 @@ BLOCK_HALF_SIZE = 0.0225
 BLOCK_COLOUR = (0.9, 0.1, 0.1, 1.0)
 TARGET_HALF_SIZE = 0.035
 """Half side (m) of the green target square."""
-TARGET_THICKNESS = 0.001
+TARGET_THICKNESS = 0.012
+"""Height (m) of the target pad: above the observation's table cut (5 mm) by more than a voxel, so the pad is seen
+with the table removed. v0 kept the table to show a 1 mm patch, and the table then took about 87% of the cloud's
+points and the block about 24 of 4096."""
 TARGET_COLOUR = (0.0, 0.8, 0.0, 1.0)
 PUSH_DISTANCE = 0.1
 """Block centre to target centre (m) at reset."""
@@ -57,10 +61,9 @@ APPROACH_CLEARANCE = 0.01
 
 
 @register_task(
-    "SugarSlideBlock-v0",
+    "SugarSlideBlock-v1",
     keystep_limit=2,
     variations=Variations.single(),
-    keep_table=True,
     instructions=("slide the block to target", "slide the block onto the target",
                   "push the block until it is sitting on top of the target", "slide the block towards the green target",
                   "cover the target with the block by pushing the block in its direction"),
