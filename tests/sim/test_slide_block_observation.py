@@ -7,7 +7,6 @@ import pytest
 
 pytest.importorskip("sapien")
 
-import sugar_envs  # noqa: E402
 from sugar_envs.fusion import TABLE_TOP_Z  # noqa: E402
 
 pytestmark = pytest.mark.sim
