@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 WEIGHTS_ROOT = Path(__file__).resolve().parent.parent / "weights"
-SHIPPED = {"sugar-cpu": "sugar-cpu", "sugar-cpu-places": "sugar-cpu-places"}
+SHIPPED = {name: name for name in ("sugar-cpu", "sugar-cpu-places", "sugar-cpu-choice")}
 """Name -> folder under ``sugar_policy/weights``."""
 PROVENANCE_FILE = "provenance.json"
 
