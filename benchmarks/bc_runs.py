@@ -12,6 +12,7 @@ from fractions import Fraction
 from pathlib import Path
 
 from sugar_envs.files import write_json_atomic
+from sugar_envs.options import EnvOptions
 from sugar_policy.bc.collect import CollectConfig, collect, git_commit
 from sugar_policy.bc.demo_format import DemoFile, demo_path
 from sugar_policy.bc.evaluate import evaluate_tasks
@@ -27,17 +28,21 @@ def is_trained(root: Path) -> bool:
     return (root / TRAIN_REPORT).exists()
 
 
-def ensure_demos(tasks: tuple[str, ...], demos: int, directory: Path, seed: int, workers: int = 1) -> None:
-    """``demos`` demos of every task in ``directory`` (collected from ``seed`` on where missing)."""
+def ensure_demos(tasks: tuple[str, ...], demos: int, directory: Path, seed: int, workers: int = 1,
+                 env: EnvOptions | None = None) -> None:
+    """``demos`` demos of every task in ``directory`` (collected from ``seed`` on where missing), recorded with the
+    env options ``env`` (default: the defaults; a file recorded with others is an error)."""
+    env = EnvOptions() if env is None else env
     missing = []
     for task in tasks:
         if demo_path(directory, task).exists():
-            with DemoFile(demo_path(directory, task), task_id=task) as demo:
+            with DemoFile(demo_path(directory, task), task_id=task, env_options=env) as demo:
                 if len(demo.seeds) >= demos:
                     continue  # no collection, so runs of one draw in parallel processes do not contend for its lock
         missing.append(task)
     if missing:
-        collect(CollectConfig(tasks=tuple(missing), demos=demos, out=str(directory), seed=seed, workers=workers))
+        collect(CollectConfig(tasks=tuple(missing), demos=demos, out=str(directory), seed=seed, workers=workers,
+                              env=env))
 
 
 def refuse_other_recipe(config: TrainConfig) -> None:

@@ -115,11 +115,13 @@ def previous_voxel_first_indices(xyz: np.ndarray, voxel_size: float) -> np.ndarr
 
 
 def previous_fusion(xyz, rgb, seg, *, workspace_low, workspace_high, num_points, voxel_size, keep_table,
-                    table_margin, rng) -> FusedCloud:
-    """The previous release's ``fuse_points``: a full copy of every array after each step."""
+                    table_margin, rng, drop_ids=()) -> FusedCloud:
+    """The previous release's ``fuse_points``: a full copy of every array after each step (``drop_ids``, newer,
+    is applied the same way, so that both give one cloud under any options)."""
     keep = (seg != 0) & np.all((xyz >= workspace_low) & (xyz <= workspace_high), axis=1)
     if not keep_table:
         keep &= xyz[:, 2] > TABLE_TOP_Z + table_margin
+    keep &= ~np.isin(seg, np.asarray(drop_ids, dtype=seg.dtype))
     xyz, rgb, seg = xyz[keep], rgb[keep], seg[keep]
     voxels = previous_voxel_first_indices(xyz, voxel_size)
     xyz, rgb, seg = xyz[voxels], rgb[voxels], seg[voxels]

@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +46,8 @@ from benchmarks.bc_runs import (
     train_runs,
 )
 from sugar_envs.files import save_figure_atomic, write_json_atomic
+from sugar_envs.observation import ObservationConfig
+from sugar_envs.options import EnvOptions
 from sugar_policy.bc.collect import git_commit
 from sugar_policy.bc.train import RECIPES, check_init_skip, recipe_config
 from sugar_policy.model.pretrained import require_place_head
@@ -109,6 +111,9 @@ class LeaderboardConfig:
     """Seed of the first demo."""
     seeds: tuple[int, ...] = (0, 1, 2)
     """Training seeds of every arm (``--quick``: the first)."""
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    """How every demo's and evaluation episode's cloud is made (the same for all arms; the policies keep it), for
+    example ``--observation.robot-points gripper``."""
     episodes: int = 50
     """Evaluation episodes per task (``--quick``: 10)."""
     eval_seed: int = 200
@@ -317,8 +322,12 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
               + (" with its place head as the action head" if arm.action_from_place else "")
               + (f", fresh parameters at {arm.fresh_lr_scale}x the recipe's lr" if arm.fresh_lr_scale else "")
               + (f", loaded weights held for {arm.hold_steps} steps" if arm.hold_steps else "") for arm in board_arms]
+    default_cloud = ObservationConfig()
+    cloud = [f"{f.name}={getattr(config.observation, f.name)}" for f in fields(ObservationConfig)
+             if getattr(config.observation, f.name) != getattr(default_cloud, f.name)]
     lines = [f"{config.recipe}, {config.demos} demos per task, {len(seeds)} seed(s), {config.episode_count()} "
-             f"episodes per task from seed {config.eval_seed}; success in % (mean ± std over seeds)", "",
+             f"episodes per task from seed {config.eval_seed}" + (f", clouds with {', '.join(cloud)}" if cloud else "")
+             + "; success in % (mean ± std over seeds)", "",
              "Arms (the weights each starts from): " + "; ".join(starts) + ".", ""]
     arms = [arm.name for arm in board_arms]
     if config.select_checkpoints:
@@ -444,9 +453,11 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
         if arm.action_from_place:
             require_place_head(arm.init)
     start = time.perf_counter()
-    ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers)
+    env = EnvOptions(observation=config.observation)
+    ensure_demos(tasks, config.demos, out / "demos", config.demo_seed, workers=config.workers, env=env)
     if config.heldout_demos:
-        ensure_demos(tasks, config.heldout_demos, out / "heldout_demos", config.heldout_seed, workers=config.workers)
+        ensure_demos(tasks, config.heldout_demos, out / "heldout_demos", config.heldout_seed, workers=config.workers,
+                     env=env)
         refuse_shared_seeds(tasks, out / "demos", out / "heldout_demos")
     timings = {"demos_minutes": (time.perf_counter() - start) / 60}
     rows, successes = [], {}

@@ -1,7 +1,8 @@
 """Fusing camera points into the fixed-size observation cloud (pure numpy, no simulator).
 
 Order of operations (docs/environment.md): drop pixels without geometry, crop to the workspace box, remove the
-table (points at or below the table top plus a margin) unless it is kept, keep one point per voxel, then sample
+table (points at or below the table top plus a margin) unless it is kept, drop the entities asked for (robot links
+the options leave out), keep one point per voxel, then sample
 exactly N points (without replacement when there are enough, every point once plus random repeats when not).
 """
 
@@ -90,14 +91,18 @@ def fuse_points(
     keep_table: bool,
     table_margin: float,
     rng: np.random.Generator,
+    drop_ids: np.ndarray | tuple = (),
 ) -> FusedCloud:
-    """Fuse raw camera points (M, 3) world xyz, (M, 3) uint8 rgb, (M,) segmentation (0 = no geometry)."""
+    """Fuse raw camera points (M, 3) world xyz, (M, 3) uint8 rgb, (M,) segmentation (0 = no geometry);
+    points whose segmentation id is in ``drop_ids`` are left out."""
     if not (len(xyz) == len(rgb) == len(segmentation)):
         raise ValueError(f"mismatched inputs: {len(xyz)} xyz, {len(rgb)} rgb, {len(segmentation)} ids")
     keep = crop_mask(xyz, np.asarray(workspace_low), np.asarray(workspace_high))
     keep &= segmentation != 0
     if not keep_table:
         keep &= xyz[:, 2] > TABLE_TOP_Z + table_margin
+    if len(drop_ids):
+        keep &= ~np.isin(segmentation, np.asarray(drop_ids))
     # compose the three selections as indices and gather each array once, at the end
     chosen = np.flatnonzero(keep)
     chosen = chosen[voxel_first_indices(xyz[chosen], voxel_size)]

@@ -27,7 +27,7 @@ from sugar_envs.observation import MAX_KEYSTEPS, is_int, observation_space
 from sugar_envs.options import EnvOptions
 from sugar_envs.planning import ArmPlanner
 from sugar_envs.registry import get_task
-from sugar_envs.robot import ROBOT_UIDS
+from sugar_envs.robot import GRIPPER_LINKS, ROBOT_UIDS
 from sugar_envs.vulkan import has_nvidia_device
 
 GRIPPER_OPEN_COMMAND, GRIPPER_CLOSED_COMMAND = 1.0, -1.0
@@ -329,7 +329,17 @@ class KeystepEnv(gymnasium.Env):
             workspace_low=np.asarray(self.config.workspace_low), workspace_high=np.asarray(self.config.workspace_high),
             num_points=self.config.num_points, voxel_size=self.config.voxel_size, keep_table=self.keep_table,
             table_margin=self.config.table_margin, rng=np.random.default_rng([self._episode_seed, self._keystep]),
+            drop_ids=self.dropped_robot_ids(),
         )
+
+    def dropped_robot_ids(self) -> list[int]:
+        """Segmentation ids of the robot links that ``robot_points`` leaves out of the cloud."""
+        if self.config.robot_points == "all":
+            return []
+        kept = GRIPPER_LINKS if self.config.robot_points == "gripper" else ()
+        robot = self.task.agent.robot
+        return sorted(i for i, entity in self.segmentation_id_map.items()
+                      if getattr(entity, "articulation", None) is robot and entity.name not in kept)
 
     def _capture_cloud(self) -> FusedCloud:
         return self.fuse(*self.camera_points())

@@ -7,7 +7,8 @@ key                shape            dtype      meaning
 =================  ===============  =========  ===============================================================
 ``pointcloud``     (N, 6)           float32    fused cloud of the three cameras: xyz (world frame, metres) then
                                                rgb in [0, 1]; N = ``num_points`` (default 4096), cropped to the
-                                               workspace box, table removed unless kept, 5 mm voxels
+                                               workspace box, table removed unless kept, robot links
+                                               kept as ``robot_points`` says, 5 mm voxels
 ``instance_id``    (N,)             int32      per-point entity id (ManiSkill segmentation id; the env's
                                                ``segmentation_id_map`` names it)
 ``gripper_pose``   (7,)             float32    tool-centre-point pose: position (world, m), quaternion w x y z
@@ -36,6 +37,10 @@ MAX_INSTRUCTION_LENGTH = 256
 INSTRUCTION_CHARSET = string.ascii_letters + string.digits + " ,.'-"
 
 
+ROBOT_POINTS = ("all", "gripper", "none")
+"""Choices of ``ObservationConfig.robot_points``."""
+
+
 def is_int(value) -> bool:
     """An int that is not a bool (``True`` is an int to Python, never a count here)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
@@ -60,6 +65,8 @@ class ObservationConfig:
     """Keep table points; None = the task's default (only slide-block keeps them)."""
     table_margin: float = 0.005
     """Points at or below table top + margin (m) are the table."""
+    robot_points: str = "all"
+    """Robot points in the cloud: ``all`` its links, only the ``gripper`` (hand and fingers), or ``none``."""
     workspace_low: tuple[float, float, float] = (-0.55, -0.6, -0.01)
     """Lower corner (m, world) of the crop box."""
     workspace_high: tuple[float, float, float] = (0.55, 0.6, 0.9)
@@ -78,6 +85,8 @@ class ObservationConfig:
             raise ValueError(f"table_margin must be a number >= 0 (m), got {self.table_margin!r}")
         if self.keep_table not in (None, True, False):
             raise ValueError(f"keep_table must be None, True or False, got {self.keep_table!r}")
+        if self.robot_points not in ROBOT_POINTS:
+            raise ValueError(f"robot_points must be one of {list(ROBOT_POINTS)}, got {self.robot_points!r}")
         corners = (self.workspace_low, self.workspace_high)
         if not all(isinstance(c, (tuple, list)) and len(c) == 3 and all(map(is_number, c)) for c in corners):
             raise ValueError(f"workspace_low and workspace_high must be three numbers each (m), got "

@@ -34,6 +34,8 @@ LOWPOLY_MIN_FACES = 24
 """Parts smaller than this are kept as they are (small coloured markers, screws)."""
 LOWPOLY_MAX_FACES = 800
 """No part keeps more (the wrist camera's D415 model alone has 425k triangles)."""
+GRIPPER_LINKS = ("panda_hand", "panda_hand_tcp", "panda_leftfinger", "panda_rightfinger")
+"""The links that ``robot_points="gripper"`` keeps in the cloud."""
 REST_QPOS = np.array([0.0, np.pi / 8, 0.0, -np.pi * 5 / 8, 0.0, np.pi * 3 / 4, -np.pi / 4, 0.04, 0.04])
 """Arm rest configuration (ManiSkill's wrist-camera Panda rest pose), gripper open."""
 BASE_POSE = sapien.Pose(ROBOT_BASE_POSITION)

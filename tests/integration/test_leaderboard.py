@@ -57,6 +57,11 @@ def test_the_pipeline_on_tiny_settings(tmp_path):
         run_leaderboard(LeaderboardConfig(**{**config.__dict__, "steps": 3}))
     with pytest.raises(ValueError, match="share seeds"):
         run_leaderboard(LeaderboardConfig(**{**config.__dict__, "out": str(tmp_path / "other"), "heldout_seed": 0}))
+    from sugar_envs.observation import ObservationConfig
+    from sugar_policy.bc.demo_format import DemoFormatError
+
+    with pytest.raises(DemoFormatError, match="other env options"):  # the demos were made with the default clouds
+        run_leaderboard(replace(config, observation=ObservationConfig(robot_points="gripper")))
 
 
 def test_paired_bootstrap_of_identical_arms_is_zero():
@@ -177,6 +182,30 @@ def test_the_table_names_the_checkpoints_that_selection_tested():
             "step_0012000, seed 1 step_0015000.") in table
     unselected = markdown(rows, config.arms(), (0, 1), TASKS, {}, replace(config, select_checkpoints=0))
     assert "Tested checkpoints" not in unselected and "| scratch |" in unselected
+
+
+def test_the_boards_cloud_options_reach_its_demos_policies_and_table(tmp_path):
+    from benchmarks.bc_runs import ensure_demos, train_run
+    from sugar_envs.observation import ObservationConfig
+    from sugar_envs.options import EnvOptions
+    from sugar_policy.bc.demo_format import DemoFile, demo_path
+    from sugar_policy.bc.train import load_run_config, recipe_config
+
+    task = TASKS[:1]
+    env = EnvOptions(observation=ObservationConfig(robot_points="none"))
+    ensure_demos(task, 1, tmp_path / "demos", 0, env=env)
+    with DemoFile(demo_path(tmp_path / "demos", task[0]), task_id=task[0], env_options=env) as demo:
+        assert demo.env_options.observation.robot_points == "none"
+    config = recipe_config("multitask-cpu", tasks=task, out=str(tmp_path / "run" / "run"), data=str(tmp_path / "demos"),
+                           demos=1)
+    train_run(replace(config, trainer=replace(config.trainer, steps=1, save_every=1)))
+    assert load_run_config(tmp_path / "run" / "run")[2] == env  # the policy evaluates on the clouds it learnt from
+    board = LeaderboardConfig(tasks=TASKS, pretrained=None, seeds=(0,), observation=env.observation)
+    rows = [{"arm": "scratch", "seed": 0, "task": t, "successes": 1, "episodes": 2, "train_steps": 5,
+             "checkpoint": "c", "recipe": {"trainer": {"steps": 5}}} for t in TASKS]
+    assert "clouds with robot_points=none;" in markdown(rows, board.arms(), (0,), TASKS, {}, board)
+    default = replace(board, observation=ObservationConfig())
+    assert "clouds with" not in markdown(rows, board.arms(), (0,), TASKS, {}, default)
 
 
 def test_an_arm_can_leave_parts_of_its_init_fresh(tmp_path):

@@ -41,6 +41,7 @@ def test_replace_changes_one_field_and_merges_observation_fields():
     ({"observation": {"num_points": True}}, "num_points must be a positive int"),
     ({"observation": {"workspace_low": [0, "x", 0]}}, "three numbers"),
     ({"observation": {"keep_table": "yes"}}, "keep_table"),
+    ({"observation": {"robot_points": "hand"}}, "robot_points must be one of"),
     ({"observation": [1, 2]}, "observation must be an ObservationConfig"),
     ({"variation": True}, "variation must be None or an int"),
     ({"max_retries": 2.5}, "max_retries"),

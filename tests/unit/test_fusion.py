@@ -35,6 +35,15 @@ def test_table_points_are_removed_unless_kept():
     assert np.allclose(sorted(kept.xyz[:, 0]), [0.0, 0.1, 0.2, 0.3])
 
 
+def test_dropped_ids_leave_the_cloud_before_down_sampling():
+    xyz = [[0, 0, 0.5], [0.001, 0, 0.5], [0.3, 0, 0.5], [0.6, 0, 0.5]]
+    # ids 7 and 8 share a voxel at 1 cm: with 7 dropped the voxel is 8's, not empty
+    cloud = fuse(xyz, seg=[7, 8, 9, 7], voxel_size=0.01, num_points=2, drop_ids=[7])
+    assert sorted(cloud.instance_id.tolist()) == [8, 9]
+    assert np.allclose(sorted(cloud.xyz[:, 0]), [0.001, 0.3])
+    assert fuse(xyz, seg=[7, 8, 9, 7], num_points=4, drop_ids=()).instance_id.tolist().count(7) == 2
+
+
 def test_voxel_downsampling_keeps_one_point_per_voxel():
     xyz = np.array([[0.001, 0.001, 0.1], [0.004, 0.002, 0.101], [0.011, 0.0, 0.1], [0.0, 0.0, 0.2]])
     assert voxel_first_indices(xyz, 0.01).tolist() == [0, 2, 3]

@@ -1,0 +1,44 @@
+"""``robot_points`` leaves the arm's links out of the cloud (``gripper``: all but the hand and fingers; ``none``:
+every link), and the cloud's fixed N points go to the rest of the scene instead (as repeats where the scene has
+fewer voxels than N)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sapien")
+
+from sugar_envs.observation import ObservationConfig  # noqa: E402
+from sugar_envs.options import EnvOptions  # noqa: E402
+from sugar_envs.robot import GRIPPER_LINKS  # noqa: E402
+
+pytestmark = pytest.mark.sim
+
+
+def observe(robot_points: str):
+    env = EnvOptions(observation=ObservationConfig(robot_points=robot_points)).make("SugarPickLift-v0")
+    obs, _ = env.reset(seed=0)
+    unwrapped = env.unwrapped
+    robot = unwrapped.task.agent.robot
+    names = {i: e.name for i, e in unwrapped.segmentation_id_map.items() if getattr(e, "articulation", None) is robot}
+    env.close()
+    return obs, names
+
+
+def test_gripper_and_none_drop_the_arm_and_give_its_points_to_the_scene():
+    clouds = {}
+    for choice in ("all", "gripper", "none"):
+        obs, robot_links = observe(choice)
+        ids = obs["instance_id"]
+        seen = {robot_links[i] for i in np.unique(ids) if i in robot_links}
+        clouds[choice] = (obs, np.isin(ids, list(robot_links)))
+        if choice == "all":
+            assert seen - set(GRIPPER_LINKS), "the arm should be in the default cloud"
+        elif choice == "gripper":
+            assert seen and seen <= set(GRIPPER_LINKS), seen
+        else:
+            assert not seen, seen
+    scene_points = {c: {tuple(p) for p in obs["pointcloud"][~robot, :3].round(5)} for c, (obs, robot) in clouds.items()}
+    assert scene_points["all"] <= scene_points["gripper"] == scene_points["none"]
+    scene_share = {c: float(np.mean(~robot)) for c, (_, robot) in clouds.items()}
+    assert scene_share["none"] == 1.0
+    assert scene_share["gripper"] > 3 * scene_share["all"], scene_share
