@@ -15,6 +15,7 @@ from importlib import metadata
 from pathlib import Path
 
 from sugar_envs.files import write_json_atomic
+from sugar_envs.observation import ROBOT_POINTS, ObservationConfig
 from sugar_envs.options import EnvOptions
 
 PACKAGES = ("sugar-bench", "mani-skill", "sapien", "mplib", "gymnasium", "numpy", "torch", "trimesh")
@@ -62,7 +63,8 @@ def demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     rows, table = [], []
     for task_id in sugar_envs.task_ids():
-        env = EnvOptions(robot_mesh=args.robot_mesh).make(task_id, render_mode="rgb_array")
+        options = EnvOptions(robot_mesh=args.robot_mesh, observation=ObservationConfig(robot_points=args.robot_points))
+        env = options.make(task_id, render_mode="rgb_array")
         obs, _ = env.reset(seed=0)
         rows.append({"title": task_id, "images": env.render(), "pointcloud": obs["pointcloud"]})
         episodes = [run_expert(env, seed) for seed in range(args.episodes)]
@@ -95,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     show.add_argument("--episodes", type=int, default=3, help="expert episodes per task (seeds 0..N-1)")
     show.add_argument("--out", default="outputs/demo", help="directory for the picture and JSON")
     show.add_argument("--robot-mesh", choices=("lowpoly", "full"), default="lowpoly")
+    show.add_argument("--robot-points", choices=ROBOT_POINTS, default="all",
+                      help="the arm's links in the cloud: all, only the gripper, or none")
     args = parser.parse_args(argv)
     if getattr(args, "episodes", 1) < 1 or getattr(args, "repeats", 1) < 1:
         parser.error("--episodes and --repeats must be >= 1")

@@ -42,3 +42,23 @@ def test_gripper_and_none_drop_the_arm_and_give_its_points_to_the_scene():
     scene_share = {c: float(np.mean(~robot)) for c, (_, robot) in clouds.items()}
     assert scene_share["none"] == 1.0
     assert scene_share["gripper"] > 3 * scene_share["all"], scene_share
+
+
+def test_the_demo_command_draws_the_clouds_with_the_robot_points_asked_for(tmp_path, monkeypatch):
+    import sugar_envs
+    import sugar_envs.visualize
+    from sugar_envs.__main__ import main
+
+    drawn = {}
+
+    def keep_the_cloud(rows, path):
+        drawn[path.parent.name] = rows[0]["pointcloud"]
+        return path
+
+    monkeypatch.setattr(sugar_envs, "task_ids", lambda: ["SugarReachTarget-v0"])
+    monkeypatch.setattr(sugar_envs.visualize, "save_task_overview", keep_the_cloud)
+    for choice in ("all", "none"):
+        assert main(["demo", "--episodes", "1", "--out", str(tmp_path / choice), "--robot-points", choice]) == 0
+    # without the arm, ReachTarget's cloud is the target and the distractors on the table: low and compact
+    assert drawn["none"][:, 2].max() < drawn["all"][:, 2].max()
+    assert (tmp_path / "none" / "demo.json").exists()
