@@ -62,3 +62,13 @@ def test_the_demo_command_draws_the_clouds_with_the_robot_points_asked_for(tmp_p
     # without the arm, ReachTarget's cloud is the target and the distractors on the table: low and compact
     assert drawn["none"][:, 2].max() < drawn["all"][:, 2].max()
     assert (tmp_path / "none" / "demo.json").exists()
+
+
+def test_the_composition_benchmark_splits_every_point_once():
+    from benchmarks.cloud_composition import composition
+
+    full, only = composition("SugarPickLift-v0", "all", 1), composition("SugarPickLift-v0", "gripper", 1)
+    for shares in (full, only):
+        assert shares["arm"] + shares["gripper"] + shares["scene"] == pytest.approx(1.0)
+    assert only["arm"] == 0 and full["arm"] > 0.5 and only["scene"] > 3 * full["scene"]
+    assert only["scene_voxels"] >= full["scene_voxels"] > 100
