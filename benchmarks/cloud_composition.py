@@ -26,10 +26,7 @@ def composition(task: str, robot_points: str, seeds: int) -> dict:
     shares = {"arm": [], "gripper": [], "scene": [], "scene_voxels": []}
     for seed in range(seeds):
         obs, _ = env.reset(seed=seed)
-        unwrapped = env.unwrapped
-        robot = unwrapped.task.agent.robot
-        links = {i: e.name for i, e in unwrapped.segmentation_id_map.items()
-                 if getattr(e, "articulation", None) is robot}
+        links = env.unwrapped.robot_link_ids()
         ids = obs["instance_id"]
         gripper = np.isin(ids, [i for i, name in links.items() if name in GRIPPER_LINKS])
         arm = np.isin(ids, list(links)) & ~gripper

@@ -332,14 +332,18 @@ class KeystepEnv(gymnasium.Env):
             drop_ids=self.dropped_robot_ids(),
         )
 
+    def robot_link_ids(self) -> dict[int, str]:
+        """Segmentation id -> name of each of the robot's links."""
+        robot = self.task.agent.robot
+        return {i: entity.name for i, entity in self.segmentation_id_map.items()
+                if getattr(entity, "articulation", None) is robot}
+
     def dropped_robot_ids(self) -> list[int]:
         """Segmentation ids of the robot links that ``robot_points`` leaves out of the cloud."""
         if self.config.robot_points == "all":
             return []
         kept = GRIPPER_LINKS if self.config.robot_points == "gripper" else ()
-        robot = self.task.agent.robot
-        return sorted(i for i, entity in self.segmentation_id_map.items()
-                      if getattr(entity, "articulation", None) is robot and entity.name not in kept)
+        return sorted(i for i, name in self.robot_link_ids().items() if name not in kept)
 
     def _capture_cloud(self) -> FusedCloud:
         return self.fuse(*self.camera_points())

@@ -17,9 +17,7 @@ pytestmark = pytest.mark.sim
 def observe(robot_points: str):
     env = EnvOptions(observation=ObservationConfig(robot_points=robot_points)).make("SugarPickLift-v0")
     obs, _ = env.reset(seed=0)
-    unwrapped = env.unwrapped
-    robot = unwrapped.task.agent.robot
-    names = {i: e.name for i, e in unwrapped.segmentation_id_map.items() if getattr(e, "articulation", None) is robot}
+    names = env.unwrapped.robot_link_ids()
     env.close()
     return obs, names
 
@@ -31,6 +29,7 @@ def test_gripper_and_none_drop_the_arm_and_give_its_points_to_the_scene():
         ids = obs["instance_id"]
         seen = {robot_links[i] for i in np.unique(ids) if i in robot_links}
         clouds[choice] = (obs, np.isin(ids, list(robot_links)))
+        assert set(GRIPPER_LINKS) < set(robot_links.values()) and "panda_link0" in robot_links.values()
         if choice == "all":
             assert seen - set(GRIPPER_LINKS), "the arm should be in the default cloud"
         elif choice == "gripper":
