@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sugar_envs.fusion import sample_fixed
 
@@ -80,3 +81,29 @@ def prepare_sample(sample: dict, config: SamplePrepConfig, rng: np.random.Genera
     return PreparedSample(points=points.astype(np.float32), instance_id=instance_id, grasp_valid=valid.copy(),
                           grasp_pose=grasp.astype(np.float32), centre=centre, radius=radius, rotation=rotation,
                           plane_kept=keep)
+
+
+def grasp_candidate_index(xyz: np.ndarray, instance_id: np.ndarray, valid: np.ndarray, count: int) -> np.ndarray:
+    """(N, count) int64 indices into the N points: for a point with a grasp, itself and then its nearest other
+    points with a grasp on the same instance, nearest first (its own index repeated where the instance has fewer
+    than ``count``); for a point without one, its own index ``count`` times. Their grasps are the poses the grasp
+    loss may match the point's prediction to (``losses.grasp_loss``'s ``candidates``)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    index = np.repeat(np.arange(len(xyz))[:, None], count, axis=1)
+    for instance in np.unique(instance_id[valid]):
+        rows = np.flatnonzero(valid & (instance_id == instance))
+        k = min(count, len(rows))
+        if k < 2:
+            continue
+        _, nearest = cKDTree(xyz[rows]).query(xyz[rows], k=k)
+        nearest = rows[nearest]
+        # a point's duplicates (a refilled cloud repeats points) may come first: put the point itself in front
+        own = nearest == rows[:, None]
+        first = np.where(own.any(axis=1), own.argmax(axis=1), 0)
+        nearest[np.arange(len(rows)), first] = nearest[:, 0]
+        nearest[:, 0] = rows
+        index[rows, :k] = nearest
+    return index

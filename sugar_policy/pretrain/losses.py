@@ -409,7 +409,7 @@ def grasp_symmetric_pose(pose: torch.Tensor) -> torch.Tensor:
 
 def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, points_xyz: torch.Tensor,
                target_valid: torch.Tensor, target_pose: torch.Tensor,
-               symmetric: bool = True) -> dict[str, torch.Tensor]:
+               symmetric: bool = True, candidates: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Grasp pose synthesis: per point, a "has a grasp" logit and a grasp pose.
 
     ``logit`` (B, N); ``offset`` (B, N, 3) from the point to the predicted grasp (TCP) position; ``rot6d``
@@ -424,7 +424,14 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
     ``symmetric`` (default True, a deviation from SUGAR's plain L2): a parallel-jaw grasp is the same grasp after
     a half turn about its approach axis, so each point's error is the smaller of those against the target and
     against ``grasp_symmetric_pose(target)``; a correct grasp with its fingers swapped is not penalised.
-    False gives the paper's plain L2."""
+    False gives the paper's plain L2.
+
+    ``candidates`` (B, N, K) long, optional (another deviation; None: SUGAR's one target per point): each valid
+    point's error is the smallest against the grasps of the K points it names (its own and its neighbours' on the
+    same object, ``batch.grasp_candidate_index``), as Contact-GraspNet scores a prediction against the nearest
+    of the grasps around its point. A point's label is the grasp whose contact is nearest, so neighbouring points
+    often carry grasps tens of degrees apart; one target each asks the network for their mean, which grasps
+    nothing."""
     bce = F.binary_cross_entropy_with_logits(logit, target_valid.to(logit.dtype))
     valid = target_valid.to(torch.bool)
     if not bool(valid.any()):
@@ -432,11 +439,19 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
     rotation = rotation_from_6d(rot6d[valid])  # (P, 3, 3)
     position = points_xyz[valid].to(offset.dtype) + offset[valid]  # (P, 3)
     pred = torch.cat([rotation, position[:, :, None]], dim=-1)  # (P, 3, 4)
-    goal = target_pose[valid].to(pred.dtype)
-    error = ((pred - goal[:, :3, :]) ** 2).mean(dim=(-2, -1))
+    if candidates is None:
+        goal = target_pose[valid][:, None]  # (P, 1, 4, 4)
+    else:
+        if candidates.shape[:2] != valid.shape:
+            raise ValueError(f"candidates must be (B, N, K) with (B, N) = {tuple(valid.shape)}, "
+                             f"got {tuple(candidates.shape)}")
+        rows = valid.nonzero()[:, 0]
+        goal = target_pose[rows[:, None], candidates[valid]]  # (P, K, 4, 4)
+    goal = goal.to(pred.dtype)
+    error = ((pred[:, None] - goal[..., :3, :]) ** 2).mean(dim=(-2, -1))  # (P, K)
     if symmetric:
-        error = torch.minimum(error, ((pred - grasp_symmetric_pose(goal)[:, :3, :]) ** 2).mean(dim=(-2, -1)))
-    return {"bce": bce, "pose": error.mean()}
+        error = torch.minimum(error, ((pred[:, None] - grasp_symmetric_pose(goal)[..., :3, :]) ** 2).mean(dim=(-2, -1)))
+    return {"bce": bce, "pose": error.min(dim=-1).values.mean()}
 
 
 # -- upsampling and cross-modal ----------------------------------------------------------------------------------

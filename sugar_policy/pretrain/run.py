@@ -299,7 +299,8 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     grouping = GroupingSpec(model_config.num_points, model_config.num_groups, model_config.group_size)
     dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
-                           places_per_scene=config.places_per_scene, place_kinds=config.place_kinds)
+                           places_per_scene=config.places_per_scene, place_kinds=config.place_kinds,
+                           grasp_candidates=config.loss.grasp_candidates)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
     if config.freeze:  # a prefix that names nothing is an error before the run directory is written
         freeze_parameters(SugarPretrainModel(model_config, config.heads), config.freeze)

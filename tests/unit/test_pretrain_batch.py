@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sugar_policy.pretrain.batch import SamplePrepConfig, prepare_sample
+from sugar_policy.pretrain.batch import SamplePrepConfig, grasp_candidate_index, prepare_sample
 
 
 def sample_with_grasps(rng, points=200):
@@ -55,3 +55,28 @@ def test_same_rng_same_sample_and_bad_config_refused():
     for bad in (dict(keep_plane=1.5), dict(keep_plane=True), dict(rotate=1)):
         with pytest.raises(ValueError):
             SamplePrepConfig(**bad)
+
+
+def test_grasp_candidates_are_a_points_nearest_labelled_points_of_its_own_instance():
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(-1, 1, (60, 3))
+    instance_id = np.repeat([0, 1, 2, 3], 15)
+    valid = rng.random(60) < 0.7
+    valid[instance_id == 0] = False
+    valid[np.flatnonzero(instance_id == 3)[1:]] = False  # instance 3: a single labelled point
+    index = grasp_candidate_index(xyz, instance_id, valid, 4)
+    assert index.shape == (60, 4) and index.dtype == np.int64
+    for n in range(60):
+        peers = np.flatnonzero(valid & (instance_id == instance_id[n]))
+        if not valid[n] or len(peers) == 1:
+            assert (index[n] == n).all()
+            continue
+        expected = peers[np.argsort(np.linalg.norm(xyz[peers] - xyz[n], axis=1))][:4]
+        assert index[n, 0] == n and list(index[n, :len(expected)]) == list(expected)
+        assert (index[n, len(expected):] == n).all()
+    # a refilled cloud repeats points: the point itself still comes first, its twin after it
+    twins = np.concatenate([xyz[:20], xyz[:20]])
+    doubled = grasp_candidate_index(twins, np.ones(40, int), np.ones(40, bool), 3)
+    assert (doubled[:, 0] == np.arange(40)).all() and (doubled[:20, 1] == np.arange(20, 40)).all()
+    with pytest.raises(ValueError, match="count"):
+        grasp_candidate_index(xyz, instance_id, valid, 0)
