@@ -428,7 +428,7 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
 
     ``candidates`` (B, N, K) long, optional (another deviation; None: SUGAR's one target per point): each valid
     point's error is the smallest against the grasps of the K points it names (its own and its neighbours' on the
-    same object, ``batch.grasp_candidate_index``), as Contact-GraspNet scores a prediction against the nearest
+    same object, ``pretrain.batch.grasp_candidate_index``), as Contact-GraspNet scores a prediction against the nearest
     of the grasps around its point. A point's label is the grasp whose contact is nearest, so neighbouring points
     often carry grasps tens of degrees apart; one target each asks the network for their mean, which grasps
     nothing."""
