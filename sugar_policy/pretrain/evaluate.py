@@ -22,6 +22,8 @@ on, seeds never used in training).
   ``grasp_candidates`` highest-logit grasps refined on the object's cloud (``sugar_envs.scenes.cloud_grasps``),
   the ``grasps_per_object`` best-scoring of them tried. Two model-free controls say what the model adds:
   ``topdown_centroid``, straight down above the cloud's centroid at random yaws, and the same refined.
+  ``*_downward_share``: the share of the predicted, random library and top-down grasps (floating) whose approach
+  is within 45 degrees of straight down, which says whether a grasp head has learnt more than the top-down mode.
 
 The clouds are shown as the corpus recorded them, in the robot's frame (no rotation about the vertical): the
 expressions name the robot's left and right, which a rotated cloud no longer has. The table is kept half the time,
@@ -227,6 +229,10 @@ def predicted_grasps(model, sample: dict, grouping: GroupingSpec, count: int, de
     return poses
 
 
+DOWNWARD_COSINE = float(np.cos(np.radians(45)))
+"""A grasp counts as downward (``*_downward_share``) when its approach axis is within 45 degrees of straight down."""
+
+
 def nearest_by_position(pose: np.ndarray, library: np.ndarray) -> tuple[int, float]:
     """(index, distance in m) of the grasp of ``library`` (L, 4, 4) whose position is nearest to ``pose``'s."""
     distances = np.linalg.norm(library[:, :3, 3] - pose[:3, 3], axis=1)
@@ -261,6 +267,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     table_rng = np.random.default_rng(VALIDATION_SEED + 2)  # and the floating rows stay as they were
     above_table = CloudRefineConfig(floor_z=TABLE_TOP_Z)
     lifts: dict[str, list[bool]] = defaultdict(list)
+    downward: dict[str, list[bool]] = defaultdict(list)
     clear: list[bool] = []
     distances, objects, table_objects = [], 0, 0
     count = config.grasps_per_object
@@ -291,6 +298,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
             distances += [distance for _, distance in nearest]
         for name, poses in floating.items():
             lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in poses]
+            # the approach axis (z) in the sample's world frame, whose z is up
+            downward[name] += list((resting[:3, :3] @ poses[:, :3, 2].T)[2] < -DOWNWARD_COSINE)
         objects += 1
         if len(feasible) < count:  # every table row on the same objects, each with count trials
             continue
@@ -313,6 +322,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     table_names = [f"table_{name}" for name in ("predicted", "refined", "random", "topdown_centroid",
                                                 "topdown_centroid_refined")]
     return {**{f"{name}_lift_rate": rate(lifts[name]) for name in (*names, *table_names)},
+            **{f"{name}_downward_share": rate(downward[name]) for name in ("predicted", "random", "topdown_centroid")},
             "table_predicted_clear_rate": rate(clear),
             "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
             "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"]),

@@ -42,6 +42,8 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
         assert 0 <= rates[name] <= 1
     assert rates["random_lift_rate"] > 0  # most antipodal library grasps lift (0.82 on the default held-out split)
     assert 0 <= rates["nearest_library_distance_cm"] < 20
+    assert rates["topdown_centroid_downward_share"] == 1.0  # straight down by construction
+    assert 0 <= rates["predicted_downward_share"] <= 1 and 0 <= rates["random_downward_share"] <= 1
     # on the table: the objects with enough library grasps clear of it, each row with the same trials
     assert 1 <= rates["table_objects"] <= 2 and rates["table_trials"] == 3 * rates["table_objects"]
     for name in ("predicted", "refined", "random", "topdown_centroid", "topdown_centroid_refined"):
