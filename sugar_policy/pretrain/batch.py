@@ -83,11 +83,11 @@ def prepare_sample(sample: dict, config: SamplePrepConfig, rng: np.random.Genera
                           plane_kept=keep)
 
 
-def grasp_candidate_index(xyz: np.ndarray, instance_id: np.ndarray, valid: np.ndarray, count: int) -> np.ndarray:
+def grasp_neighbour_index(xyz: np.ndarray, instance_id: np.ndarray, valid: np.ndarray, count: int) -> np.ndarray:
     """(N, count) int64 indices into the N points: for a point with a grasp, itself and then its nearest other
     points with a grasp on the same instance, nearest first (its own index repeated where the instance has fewer
     than ``count``); for a point without one, its own index ``count`` times. Their grasps are the poses the grasp
-    loss may match the point's prediction to (``losses.grasp_loss``'s ``candidates``)."""
+    loss may match the point's prediction to (``losses.grasp_loss``'s ``neighbours``)."""
     xyz = np.asarray(xyz, dtype=np.float64)
     valid = np.asarray(valid, dtype=bool)
     if count < 1:

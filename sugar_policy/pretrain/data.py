@@ -31,7 +31,7 @@ from torch.utils.data import Dataset, Sampler
 from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, Place, objects_of, place_expressions
 from sugar_envs.scenes.shards import SHARD_DIR, CorpusError, _open_shard, read_corpus_info, shard_path
 from sugar_policy.model.grouping import group_cloud
-from sugar_policy.pretrain.batch import PreparedSample, SamplePrepConfig, grasp_candidate_index, prepare_sample
+from sugar_policy.pretrain.batch import PreparedSample, SamplePrepConfig, grasp_neighbour_index, prepare_sample
 from sugar_policy.pretrain.text_bank import TextBank
 
 KINDS = ("single", "multi", "grasp")
@@ -135,9 +135,9 @@ class PretrainDataset(Dataset):
     def __init__(self, corpora: dict[str, CorpusArrays], bank: TextBank, grouping: GroupingSpec,
                  prep: SamplePrepConfig, seed: int, min_instance_points: int = 32, deterministic: bool = False,
                  expressions_per_scene: int = 1, places_per_scene: int = 0, place_kinds: tuple[str, ...] = ("side",),
-                 grasp_candidates: int = 1):
+                 grasp_neighbours: int = 1):
         self.corpora, self.bank, self.grouping, self.prep = corpora, bank, grouping, prep
-        self.grasp_candidates = grasp_candidates
+        self.grasp_neighbours = grasp_neighbours
         self.expressions_per_scene, self.places_per_scene = expressions_per_scene, places_per_scene
         self.place_kinds = place_kinds
         self.seed, self.min_instance_points, self.deterministic = seed, min_instance_points, deterministic
@@ -179,9 +179,9 @@ class PretrainDataset(Dataset):
                 "radius": prepared.radius}
         if kind == "grasp":
             item.update(grasp_valid=prepared.grasp_valid, grasp_pose=prepared.grasp_pose)
-            if self.grasp_candidates > 1:
-                item["grasp_candidates"] = grasp_candidate_index(prepared.points[:, :3], prepared.instance_id,
-                                                                 prepared.grasp_valid, self.grasp_candidates)
+            if self.grasp_neighbours > 1:
+                item["grasp_neighbours"] = grasp_neighbour_index(prepared.points[:, :3], prepared.instance_id,
+                                                                 prepared.grasp_valid, self.grasp_neighbours)
             return item
         image_features = self.corpora[SOURCE_OF[kind]].image_features
         if image_features is not None:
@@ -344,8 +344,8 @@ class PretrainBatch:
     """(B, N) bool: the point has a grasp."""
     grasp_pose: torch.Tensor | None = None
     """(B, N, 4, 4) its grasp in the normalised frame."""
-    grasp_candidates: torch.Tensor | None = None
-    """(B, N, K) long: the points whose grasps each point's prediction may match (``grasp_candidate_index``);
+    grasp_neighbours: torch.Tensor | None = None
+    """(B, N, K) long: the points whose grasps each point's prediction may match (``grasp_neighbour_index``);
     None: only its own."""
 
     def __len__(self) -> int:
@@ -378,8 +378,8 @@ class PretrainBatch:
                     group_idx=stack("group_idx", torch.long))
         if kind == "grasp":
             batch.grasp_valid, batch.grasp_pose = stack("grasp_valid", torch.bool), stack("grasp_pose", torch.float32)
-            if "grasp_candidates" in items[0]:
-                batch.grasp_candidates = stack("grasp_candidates", torch.long)
+            if "grasp_neighbours" in items[0]:
+                batch.grasp_neighbours = stack("grasp_neighbours", torch.long)
             return batch
         batch.teacher = stack("teacher", torch.float32)
         if "image_teacher" in items[0]:

@@ -409,7 +409,7 @@ def grasp_symmetric_pose(pose: torch.Tensor) -> torch.Tensor:
 
 def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, points_xyz: torch.Tensor,
                target_valid: torch.Tensor, target_pose: torch.Tensor,
-               symmetric: bool = True, candidates: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+               symmetric: bool = True, neighbours: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Grasp pose synthesis: per point, a "has a grasp" logit and a grasp pose.
 
     ``logit`` (B, N); ``offset`` (B, N, 3) from the point to the predicted grasp (TCP) position; ``rot6d``
@@ -426,9 +426,9 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
     against ``grasp_symmetric_pose(target)``; a correct grasp with its fingers swapped is not penalised.
     False gives the paper's plain L2.
 
-    ``candidates`` (B, N, K) long, optional (another deviation; None: SUGAR's one target per point): each valid
+    ``neighbours`` (B, N, K) long, optional (another deviation; None: SUGAR's one target per point): each valid
     point's error is the smallest against the grasps of the K points it names (its own and its neighbours' on the
-    same object, ``pretrain.batch.grasp_candidate_index``), as Contact-GraspNet scores a prediction against the nearest
+    same object, ``pretrain.batch.grasp_neighbour_index``), as Contact-GraspNet scores a prediction against the nearest
     of the grasps around its point. A point's label is the grasp whose contact is nearest, so neighbouring points
     often carry grasps tens of degrees apart; one target each asks the network for their mean, which grasps
     nothing."""
@@ -439,14 +439,14 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
     rotation = rotation_from_6d(rot6d[valid])  # (P, 3, 3)
     position = points_xyz[valid].to(offset.dtype) + offset[valid]  # (P, 3)
     pred = torch.cat([rotation, position[:, :, None]], dim=-1)  # (P, 3, 4)
-    if candidates is None:
+    if neighbours is None:
         goal = target_pose[valid][:, None]  # (P, 1, 4, 4)
     else:
-        if candidates.shape[:2] != valid.shape:
-            raise ValueError(f"candidates must be (B, N, K) with (B, N) = {tuple(valid.shape)}, "
-                             f"got {tuple(candidates.shape)}")
+        if neighbours.shape[:2] != valid.shape:
+            raise ValueError(f"neighbours must be (B, N, K) with (B, N) = {tuple(valid.shape)}, "
+                             f"got {tuple(neighbours.shape)}")
         rows = valid.nonzero()[:, 0]
-        goal = target_pose[rows[:, None], candidates[valid]]  # (P, K, 4, 4)
+        goal = target_pose[rows[:, None], neighbours[valid]]  # (P, K, 4, 4)
     goal = goal.to(pred.dtype)
     error = ((pred[:, None] - goal[..., :3, :]) ** 2).mean(dim=(-2, -1))  # (P, K)
     if symmetric:

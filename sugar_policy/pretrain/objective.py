@@ -54,16 +54,16 @@ class PretrainLossConfig:
     (``PretrainConfig.places_per_scene`` > 0)."""
     symmetric_grasps: bool = True
     """Score a grasp's pose against the better of it and its half turn about the approach axis (False: plain L2)."""
-    grasp_candidates: int = 1
-    """Score each point's grasp pose against the nearest of the grasps of itself and its ``grasp_candidates`` - 1
+    grasp_neighbours: int = 1
+    """Score each point's grasp pose against the nearest of the grasps of itself and its ``grasp_neighbours`` - 1
     nearest points with a grasp on the same object (1: its own grasp only, as SUGAR; not in SUGAR above 1)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.mask_ratio < 1:
             raise ValueError(f"mask_ratio must be in (0, 1), got {self.mask_ratio}")
-        if isinstance(self.grasp_candidates, bool) or not isinstance(self.grasp_candidates, int) \
-                or self.grasp_candidates < 1:
-            raise ValueError(f"grasp_candidates must be an int >= 1, got {self.grasp_candidates!r}")
+        if isinstance(self.grasp_neighbours, bool) or not isinstance(self.grasp_neighbours, int) \
+                or self.grasp_neighbours < 1:
+            raise ValueError(f"grasp_neighbours must be an int >= 1, got {self.grasp_neighbours!r}")
         for name in ("colour_weight", "reg_choice", *TASK_NAMES):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
@@ -144,7 +144,7 @@ class PretrainObjective:
         if "gps" in out:
             gps = out["gps"]
             parts = grasp_loss(gps.logit, gps.offset, gps.rot6d, batch.points[..., :3], batch.grasp_valid,
-                               batch.grasp_pose, symmetric=c.symmetric_grasps, candidates=batch.grasp_candidates)
+                               batch.grasp_pose, symmetric=c.symmetric_grasps, neighbours=batch.grasp_neighbours)
             losses["gps"] = parts["bce"] + parts["pose"]
             scalars.update(gps_bce=float(parts["bce"].detach()), gps_pose=float(parts["pose"].detach()))
         if not losses:

@@ -300,7 +300,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
                            places_per_scene=config.places_per_scene, place_kinds=config.place_kinds,
-                           grasp_candidates=config.loss.grasp_candidates)
+                           grasp_neighbours=config.loss.grasp_neighbours)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
     if config.freeze:  # a prefix that names nothing is an error before the run directory is written
         freeze_parameters(SugarPretrainModel(model_config, config.heads), config.freeze)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sugar_policy.pretrain.batch import SamplePrepConfig, grasp_candidate_index, prepare_sample
+from sugar_policy.pretrain.batch import SamplePrepConfig, grasp_neighbour_index, prepare_sample
 
 
 def sample_with_grasps(rng, points=200):
@@ -57,14 +57,14 @@ def test_same_rng_same_sample_and_bad_config_refused():
             SamplePrepConfig(**bad)
 
 
-def test_grasp_candidates_are_a_points_nearest_labelled_points_of_its_own_instance():
+def test_grasp_neighbours_are_a_points_nearest_labelled_points_of_its_own_instance():
     rng = np.random.default_rng(4)
     xyz = rng.uniform(-1, 1, (60, 3))
     instance_id = np.repeat([0, 1, 2, 3], 15)
     valid = rng.random(60) < 0.7
     valid[instance_id == 0] = False
     valid[np.flatnonzero(instance_id == 3)[1:]] = False  # instance 3: a single labelled point
-    index = grasp_candidate_index(xyz, instance_id, valid, 4)
+    index = grasp_neighbour_index(xyz, instance_id, valid, 4)
     assert index.shape == (60, 4) and index.dtype == np.int64
     for n in range(60):
         peers = np.flatnonzero(valid & (instance_id == instance_id[n]))
@@ -76,7 +76,7 @@ def test_grasp_candidates_are_a_points_nearest_labelled_points_of_its_own_instan
         assert (index[n, len(expected):] == n).all()
     # a refilled cloud repeats points: the point itself still comes first, its twin after it
     twins = np.concatenate([xyz[:20], xyz[:20]])
-    doubled = grasp_candidate_index(twins, np.ones(40, int), np.ones(40, bool), 3)
+    doubled = grasp_neighbour_index(twins, np.ones(40, int), np.ones(40, bool), 3)
     assert (doubled[:, 0] == np.arange(40)).all() and (doubled[:20, 1] == np.arange(20, 40)).all()
     with pytest.raises(ValueError, match="count"):
-        grasp_candidate_index(xyz, instance_id, valid, 0)
+        grasp_neighbour_index(xyz, instance_id, valid, 0)

@@ -149,15 +149,15 @@ def test_collated_kinds_carry_their_targets(dataset):
     assert batch.expression_tokens.shape[1] == 2 and batch.expression_target.shape == (2, 2, 4096)
     grasp = PretrainBatch.collate([dataset[dataset.offsets["grasp"][0]]])
     assert grasp.kind == "grasp" and grasp.grasp_pose.shape == (1, 4096, 4, 4) and grasp.grasp_valid.any()
-    assert grasp.grasp_candidates is None  # one target per point unless asked
+    assert grasp.grasp_neighbours is None  # one target per point unless asked
     neighbours = PretrainDataset(dataset.corpora, dataset.bank, dataset.grouping, SamplePrepConfig(), seed=0,
-                                 grasp_candidates=5)
+                                 grasp_neighbours=5)
     k = neighbours.offsets["grasp"][0]
     batch = PretrainBatch.collate([neighbours[k], neighbours[k + 1]])
-    assert batch.grasp_candidates.shape == (2, 4096, 5) and batch.grasp_candidates.dtype == torch.long
+    assert batch.grasp_neighbours.shape == (2, 4096, 5) and batch.grasp_neighbours.dtype == torch.long
     own = torch.arange(4096).expand(2, -1)
-    assert torch.equal(batch.grasp_candidates[..., 0], own)  # each point's own grasp first
-    picked = torch.gather(batch.grasp_valid, 1, batch.grasp_candidates.flatten(1)).view(2, 4096, 5)
+    assert torch.equal(batch.grasp_neighbours[..., 0], own)  # each point's own grasp first
+    picked = torch.gather(batch.grasp_valid, 1, batch.grasp_neighbours.flatten(1)).view(2, 4096, 5)
     assert picked[batch.grasp_valid].all()  # a labelled point's candidates all have grasps
     with pytest.raises(ValueError, match="one kind"):
         PretrainBatch.collate([dataset[0], dataset[start]])

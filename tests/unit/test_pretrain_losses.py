@@ -390,18 +390,18 @@ def test_grasp_pose_loss_takes_the_nearest_candidate_and_one_candidate_is_the_pl
     rot6d = torch.randn(2, 6, 6, generator=g, dtype=torch.float64)
     own = torch.arange(6).expand(2, 6)[..., None]
     plain = grasp_loss(logit, offset, rot6d, xyz, valid, pose)
-    assert grasp_loss(logit, offset, rot6d, xyz, valid, pose, candidates=own)["pose"].item() == \
+    assert grasp_loss(logit, offset, rot6d, xyz, valid, pose, neighbours=own)["pose"].item() == \
         pytest.approx(plain["pose"].item(), rel=1e-12)
     # every point predicts the grasp of point (n + 1) mod 6: zero once that point is a candidate, not before
     shifted = pose.roll(-1, dims=1)
     offset, rot6d = shifted[..., :3, 3] - xyz, rotation_to_6d(shifted[..., :3, :3])
     candidates = torch.stack([own[..., 0], (own[..., 0] + 1) % 6, (own[..., 0] + 3) % 6], dim=-1)
     assert grasp_loss(logit, offset, rot6d, xyz, valid, pose)["pose"].item() > 0.01
-    assert grasp_loss(logit, offset, rot6d, xyz, valid, pose, candidates=candidates)["pose"].item() == \
+    assert grasp_loss(logit, offset, rot6d, xyz, valid, pose, neighbours=candidates)["pose"].item() == \
         pytest.approx(0.0, abs=1e-12)
     # against a loop: each valid point's smallest symmetric error over its candidates
     rot6d = torch.randn(2, 6, 6, generator=g, dtype=torch.float64)
-    out = grasp_loss(logit, offset, rot6d, xyz, valid, pose, candidates=candidates)
+    out = grasp_loss(logit, offset, rot6d, xyz, valid, pose, neighbours=candidates)
     errors = []
     for b, n in valid.nonzero().tolist():
         pred = torch.cat([rotation_from_6d(rot6d[b, n]), (xyz[b, n] + offset[b, n])[:, None]], dim=1)
@@ -412,8 +412,8 @@ def test_grasp_pose_loss_takes_the_nearest_candidate_and_one_candidate_is_the_pl
             best.append(min(((pred - pose[b, c, :3]) ** 2).mean().item(), ((pred - flip) ** 2).mean().item()))
         errors.append(min(best))
     assert out["pose"].item() == pytest.approx(float(np.mean(errors)), rel=1e-9)
-    with pytest.raises(ValueError, match="candidates"):
-        grasp_loss(logit, offset, rot6d, xyz, valid, pose, candidates=candidates[:1])
+    with pytest.raises(ValueError, match="neighbours"):
+        grasp_loss(logit, offset, rot6d, xyz, valid, pose, neighbours=candidates[:1])
 
 
 # -- interpolation, cross-modal, masking -----------------------------------------------------------------------

@@ -301,20 +301,20 @@ def test_a_run_from_another_runs_weights_with_the_choice_loss(corpus, run, tmp_p
     assert not (tmp_path / "other").exists()
 
 
-def test_grasp_candidates_score_each_point_against_the_nearest_of_its_neighbours_grasps(corpus, run, tmp_path):
+def test_grasp_neighbours_score_each_point_against_the_nearest_of_its_neighbours_grasps(corpus, run, tmp_path):
     poses = {}
     for count in (1, 8):
         out = tmp_path / f"candidates-{count}"
         pretrain(replace(config_for(corpus, out, steps=1), init=str(run), stage1_share=0.0, mix=(0, 0, 1),
-                         loss=PretrainLossConfig(grasp_candidates=count)))
-        assert json.loads((out / "config.json").read_text())["pretrain"]["loss"]["grasp_candidates"] == count
+                         loss=PretrainLossConfig(grasp_neighbours=count)))
+        assert json.loads((out / "config.json").read_text())["pretrain"]["loss"]["grasp_neighbours"] == count
         with open(RunLayout(out).metrics) as handle:
             row = next(csv.DictReader(handle))
         poses[count] = float(row["gps_pose"])
     assert 0 < poses[8] < poses[1]  # the same first batch and weights: the nearest of 8 grasps is nearer
     for bad in (0, True, 2.0):
-        with pytest.raises(ValueError, match="grasp_candidates"):
-            PretrainLossConfig(grasp_candidates=bad)
+        with pytest.raises(ValueError, match="grasp_neighbours"):
+            PretrainLossConfig(grasp_neighbours=bad)
 
 
 def test_a_frozen_patch_embedding_keeps_its_starting_weights(corpus, run, tmp_path):
