@@ -231,6 +231,8 @@ def predicted_grasps(model, sample: dict, grouping: GroupingSpec, count: int, de
 
 DOWNWARD_COSINE = float(np.cos(np.radians(45)))
 """A grasp counts as downward (``*_downward_share``) when its approach axis is within 45 degrees of straight down."""
+DOWNWARD_KINDS = ("predicted", "random", "topdown_centroid")
+"""The floating grasps whose ``*_downward_share`` is reported."""
 
 
 def nearest_by_position(pose: np.ndarray, library: np.ndarray) -> tuple[int, float]:
@@ -298,8 +300,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
             distances += [distance for _, distance in nearest]
         for name, poses in floating.items():
             lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in poses]
-            # the approach axis (z) in the sample's world frame, whose z is up
-            downward[name] += list((resting[:3, :3] @ poses[:, :3, 2].T)[2] < -DOWNWARD_COSINE)
+            if name in DOWNWARD_KINDS:  # the approach axis (z) in the sample's world frame, whose z is up
+                downward[name] += list((resting[:3, :3] @ poses[:, :3, 2].T)[2] < -DOWNWARD_COSINE)
         objects += 1
         if len(feasible) < count:  # every table row on the same objects, each with count trials
             continue
@@ -322,7 +324,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     table_names = [f"table_{name}" for name in ("predicted", "refined", "random", "topdown_centroid",
                                                 "topdown_centroid_refined")]
     return {**{f"{name}_lift_rate": rate(lifts[name]) for name in (*names, *table_names)},
-            **{f"{name}_downward_share": rate(downward[name]) for name in ("predicted", "random", "topdown_centroid")},
+            **{f"{name}_downward_share": rate(downward[name]) for name in DOWNWARD_KINDS},
             "table_predicted_clear_rate": rate(clear),
             "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
             "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"]),
