@@ -22,7 +22,8 @@ Under ``--out`` (``outputs/leaderboard``): ``demos/``, ``runs/<arm>/seed_<s>/`` 
 ``results.json`` (every run and task: successes, episodes, Wilson 95% interval, checkpoint, commit, recipe),
 ``leaderboard.md`` (tasks as columns, arms as rows, mean +- std over seeds, and each arm minus scratch with a 95%
 interval from a paired bootstrap over seeds and episodes) and ``leaderboard.png``. A re-run skips finished runs,
-resumes an unfinished training, refuses a run made with another recipe, and writes its files atomically.
+resumes an unfinished training, refuses a run made with another recipe, and writes its files atomically; while
+seeds are still to train, the files cover the finished seeds and say they are partial.
 """
 
 from __future__ import annotations
@@ -490,14 +491,28 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
                              "checkpoint": result["checkpoint"], "commit": result["commit"], "recipe": saved,
                              "train_steps": report["train_steps"],
                              **keystep_summary(heldout.get(task))})
+        finished = tuple(s for s in seeds if all((arm.name, s, tasks[0]) in successes for arm in arms))
+        if finished and finished != seeds:  # what a later interruption would otherwise take with it
+            write_board(out, config, rows, successes, arms, finished, tasks, timings, complete=False)
+    return write_board(out, config, rows, successes, arms, seeds, tasks, timings, complete=True)
+
+
+def write_board(out: Path, config: LeaderboardConfig, rows: list[dict], successes: dict, arms: list[Arm],
+                seeds: tuple[int, ...], tasks: tuple[str, ...], timings: dict, complete: bool) -> dict:
+    """``results.json``, ``leaderboard.md`` and ``leaderboard.png`` over the runs of ``seeds``; an incomplete board
+    (some of ``config``'s seeds still to train) says so in each."""
+    rows = [row for row in rows if row["seed"] in seeds]
     rng = np.random.default_rng(0)
     differences = {arm.name: paired_bootstrap(successes, arm.name, "scratch", seeds, tasks, rng) for arm in arms[1:]}
     names = [arm.name for arm in arms]
-    results = {"config": asdict(config), "tasks": list(tasks), "seeds": list(seeds), "episodes": episodes,
-               "commit": git_commit(), "runs": rows, "timings": timings,
+    results = {"config": asdict(config), "tasks": list(tasks), "seeds": list(seeds), "complete": complete,
+               "episodes": config.episode_count(), "commit": git_commit(), "runs": rows, "timings": timings,
                "differences": {arm: {t: list(v) for t, v in d.items()} for arm, d in differences.items()}}
     write_json_atomic(out / "results.json", results)
     text = markdown(rows, arms, seeds, tasks, differences, config)
+    if not complete:
+        text = (f"**Partial board: seed(s) {', '.join(map(str, seeds))} of {', '.join(map(str, config.seed_list()))} "
+                "finished**; a re-run trains the rest and rewrites this file.\n\n" + text)
     tmp = out / ".leaderboard.md.tmp"
     tmp.write_text(text)
     tmp.replace(out / "leaderboard.md")

@@ -294,3 +294,53 @@ def test_repeated_init_flags_add_arms_instead_of_replacing_each_other():
                                                "--init-skip", "a=decoder", "--init-skip", "b=encoder.tokenizer"])
     assert [(arm.name, arm.skip) for arm in config.arms()] == [
         ("scratch", ()), ("pretrained", ()), ("a", ("decoder",)), ("b", ("encoder.tokenizer",))]
+
+
+def test_an_interrupted_board_keeps_the_tables_of_its_finished_seeds(tmp_path, monkeypatch):
+    import benchmarks.leaderboard as board
+    from benchmarks.bc_runs import TRAIN_REPORT
+
+    trained = []
+
+    def fake_train(configs, threads):  # training as the board sees it: a report, a saved config; finished: skipped
+        if any(c.trainer.seed == 1 for c in configs) and "interrupt" in trained:
+            raise KeyboardInterrupt
+        for c in configs:
+            run = tmp_path / "board" / c.out
+            if (run.parent / TRAIN_REPORT).exists():
+                continue
+            run.mkdir(parents=True, exist_ok=True)
+            (run / "config.json").write_text(json.dumps({"train": {"trainer": {"steps": 2}}}))
+            (run.parent / TRAIN_REPORT).write_text("{}")
+            trained.append((c.init, c.trainer.seed))
+        return [{"train_steps": 2} for _ in configs]
+
+    def fake_eval(run_dir, tasks, episodes, seed, workers, checkpoint=None):
+        won = 1.0 if "pretrained" in str(run_dir) else 0.0
+        return {t: {"results": [{"success": won}] * episodes, "successes": int(won) * episodes, "episodes": episodes,
+                    "checkpoint": str(run_dir), "commit": "c"} for t in tasks}
+
+    monkeypatch.setattr(board, "ensure_demos", lambda *a, **k: None)
+    monkeypatch.setattr(board, "train_runs", fake_train)
+    monkeypatch.setattr(board, "evaluate_run", fake_eval)
+    monkeypatch.setattr(board, "run_config", lambda config, tasks, arm, seed, run_dir, demos: replace(
+        board.recipe_config(config.recipe, tasks=tasks, out=str(run_dir.relative_to(tmp_path / "board")),
+                            data="demos", demos=1, init=arm.init), trainer=TrainerConfig(steps=2, seed=seed)))
+    config = LeaderboardConfig(out=str(tmp_path / "board"), tasks=TASKS, demos=1, seeds=(0, 1), episodes=2,
+                               heldout_demos=0, workers=1)
+    trained.append("interrupt")
+    with pytest.raises(KeyboardInterrupt):  # the second seed never finishes
+        run_leaderboard(config)
+    partial = json.loads((tmp_path / "board" / "results.json").read_text())
+    assert partial["complete"] is False and partial["seeds"] == [0]
+    assert {(r["arm"], r["seed"]) for r in partial["runs"]} == {("scratch", 0), ("pretrained", 0)}
+    assert partial["differences"]["pretrained"]["mean"][0] == pytest.approx(100.0)
+    table = (tmp_path / "board" / "leaderboard.md").read_text()
+    assert table.startswith("**Partial board: seed(s) 0 of 0, 1 finished**") and "1 seed(s)" in table
+    assert (tmp_path / "board" / "leaderboard.png").stat().st_size > 1000
+    trained.remove("interrupt")
+    results = run_leaderboard(config)  # the re-run trains only seed 1 and writes the whole board
+    assert [seed for _, seed in trained] == [0, 0, 1, 1]
+    assert results["complete"] is True and results["seeds"] == [0, 1]
+    table = (tmp_path / "board" / "leaderboard.md").read_text()
+    assert "Partial" not in table and "2 seed(s)" in table
