@@ -374,7 +374,8 @@ def markdown(rows: list[dict], board_arms: list[Arm], seeds: tuple[int, ...], ta
     return "\n".join(lines) + "\n"
 
 
-def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...], path: Path) -> None:
+def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple[str, ...], path: Path,
+         title: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -392,6 +393,8 @@ def plot(rows: list[dict], arms: list[str], seeds: tuple[int, ...], tasks: tuple
         axis.bar(x + (i - (len(arms) - 1) / 2) * width, means, width, yerr=errors, capsize=2, label=arm)
     axis.set_xticks(x, [short(t) for t in tasks] + ["mean"], rotation=30, ha="right", fontsize=8)
     axis.set_ylabel("success (%), mean ± std over seeds")
+    if title:
+        axis.set_title(title, fontsize=9)
     axis.set_ylim(0, 105)
     axis.legend(fontsize=8)
     axis.grid(axis="y", alpha=0.3)
@@ -510,13 +513,14 @@ def write_board(out: Path, config: LeaderboardConfig, rows: list[dict], successe
                "differences": {arm: {t: list(v) for t, v in d.items()} for arm, d in differences.items()}}
     write_json_atomic(out / "results.json", results)
     text = markdown(rows, arms, seeds, tasks, differences, config)
-    if not complete:
-        text = (f"**Partial board: seed(s) {', '.join(map(str, seeds))} of {', '.join(map(str, config.seed_list()))} "
-                "finished**; a re-run trains the rest and rewrites this file.\n\n" + text)
+    listed = ", ".join(map(str, config.seed_list()))
+    partial = None if complete else f"Partial board: seed(s) {', '.join(map(str, seeds))} of {listed} finished"
+    if partial:
+        text = f"**{partial}**; a re-run trains the rest and rewrites this file.\n\n" + text
     tmp = out / ".leaderboard.md.tmp"
     tmp.write_text(text)
     tmp.replace(out / "leaderboard.md")
-    plot(rows, names, seeds, tasks, out / "leaderboard.png")
+    plot(rows, names, seeds, tasks, out / "leaderboard.png", title=partial)
     written = [out / "results.json", out / "leaderboard.md", out / "leaderboard.png"]
     if config.select_checkpoints:
         plot_selection(out, names, seeds, out / "selection.png")
