@@ -467,6 +467,7 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
     rows, successes = [], {}
     jobs = [(arm, seed) for seed in seeds for arm in arms]  # a seed's arms train side by side
     batches = training_batches(jobs, out, config.parallel)
+    partial_seeds: tuple[int, ...] = ()
     for batch in batches:
         roots = [run_root(out, arm.name, seed) for arm, seed in batch]
         configs = [run_config(config, tasks, arm, seed, root / "run", out / "demos")
@@ -495,8 +496,9 @@ def run_leaderboard(config: LeaderboardConfig) -> dict:
                              "train_steps": report["train_steps"],
                              **keystep_summary(heldout.get(task))})
         finished = tuple(s for s in seeds if all((arm.name, s, tasks[0]) in successes for arm in arms))
-        if finished and finished != seeds:  # what a later interruption would otherwise take with it
+        if finished not in (partial_seeds, seeds):  # a new seed done: what a later interruption would otherwise take
             write_board(out, config, rows, successes, arms, finished, tasks, timings, complete=False)
+            partial_seeds = finished
     return write_board(out, config, rows, successes, arms, seeds, tasks, timings, complete=True)
 
 

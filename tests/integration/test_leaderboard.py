@@ -300,10 +300,10 @@ def test_an_interrupted_board_keeps_the_tables_of_its_finished_seeds(tmp_path, m
     import benchmarks.leaderboard as board
     from benchmarks.bc_runs import TRAIN_REPORT
 
-    trained = []
+    trained, interrupt = [], {"seed 1": True}
 
     def fake_train(configs, threads):  # training as the board sees it: a report, a saved config; finished: skipped
-        if any(c.trainer.seed == 1 for c in configs) and "interrupt" in trained:
+        if any(c.trainer.seed == 1 for c in configs) and interrupt["seed 1"]:
             raise KeyboardInterrupt
         for c in configs:
             run = tmp_path / "board" / c.out
@@ -328,7 +328,6 @@ def test_an_interrupted_board_keeps_the_tables_of_its_finished_seeds(tmp_path, m
                             data="demos", demos=1, init=arm.init), trainer=TrainerConfig(steps=2, seed=seed)))
     config = LeaderboardConfig(out=str(tmp_path / "board"), tasks=TASKS, demos=1, seeds=(0, 1), episodes=2,
                                heldout_demos=0, workers=1)
-    trained.append("interrupt")
     with pytest.raises(KeyboardInterrupt):  # the second seed never finishes
         run_leaderboard(config)
     partial = json.loads((tmp_path / "board" / "results.json").read_text())
@@ -338,7 +337,7 @@ def test_an_interrupted_board_keeps_the_tables_of_its_finished_seeds(tmp_path, m
     table = (tmp_path / "board" / "leaderboard.md").read_text()
     assert table.startswith("**Partial board: seed(s) 0 of 0, 1 finished**") and "1 seed(s)" in table
     assert (tmp_path / "board" / "leaderboard.png").stat().st_size > 1000
-    trained.remove("interrupt")
+    interrupt["seed 1"] = False
     results = run_leaderboard(config)  # the re-run trains only seed 1 and writes the whole board
     assert [seed for _, seed in trained] == [0, 0, 1, 1]
     assert results["complete"] is True and results["seeds"] == [0, 1]
