@@ -21,7 +21,9 @@ on, seeds never used in training).
   (the nearest library grasps lift, the predictions do not) or pick places where grasps are hard. ``refined``: the
   ``grasp_candidates`` highest-logit grasps refined on the object's cloud (``sugar_envs.scenes.cloud_grasps``),
   the ``grasps_per_object`` best-scoring of them tried. Two model-free controls say what the model adds:
-  ``topdown_centroid``, straight down above the cloud's centroid at random yaws, and the same refined.
+  ``topdown_centroid``, straight down above the cloud's centroid at random yaws, and the same refined. Two rows
+  swap parts between the predictions and that control to say which part fails: ``predicted_rotation_at_centroid``
+  and ``topdown_at_predicted_position`` (``swapped_grasps``).
   ``*_downward_share``: the share of the predicted, random library and top-down grasps (floating) whose approach
   is within 45 degrees of straight down, which says whether a grasp head has learnt more than the top-down mode.
 
@@ -235,6 +237,21 @@ DOWNWARD_KINDS = ("predicted", "random", "topdown_centroid")
 """The floating grasps whose ``*_downward_share`` is reported."""
 
 
+SWAPPED_KINDS = ("predicted_rotation_at_centroid", "topdown_at_predicted_position")
+"""The floating rows that split a predicted grasp's failure into its rotation and its position (``swapped_grasps``)."""
+
+
+def swapped_grasps(predicted: np.ndarray, topdown: np.ndarray) -> dict[str, np.ndarray]:
+    """The predicted grasps (K, 4, 4) with their position or their rotation taken from the top-down control's
+    (K, 4, 4): each predicted rotation at the control's TCP above the centroid, and each control rotation (straight
+    down, a random yaw) at the predicted TCP. Lifting like the control in the first row and like the predictions in
+    the second means the predictions miss by position; the other way round, by rotation."""
+    at_centroid, at_predicted = predicted.copy(), topdown.copy()
+    at_centroid[:, :3, 3] = topdown[:, :3, 3]
+    at_predicted[:, :3, 3] = predicted[:, :3, 3]
+    return dict(zip(SWAPPED_KINDS, (at_centroid, at_predicted), strict=True))
+
+
 def nearest_by_position(pose: np.ndarray, library: np.ndarray) -> tuple[int, float]:
     """(index, distance in m) of the grasp of ``library`` (L, 4, 4) whose position is nearest to ``pose``'s."""
     distances = np.linalg.norm(library[:, :3, 3] - pose[:3, 3], axis=1)
@@ -291,7 +308,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
         world = {"predicted": candidates[:count],  # the world frame of the sample, as the model sees it
                  "refined": refine_grasps(candidates, xyz, count, normals=normals),
                  "topdown_centroid": topdown,
-                 "topdown_centroid_refined": refine_grasps(topdown, xyz, count, normals=normals)}
+                 "topdown_centroid_refined": refine_grasps(topdown, xyz, count, normals=normals),
+                 **swapped_grasps(candidates[:count], topdown)}
         floating = {name: to_object @ poses for name, poses in world.items()}  # every kind in the object's frame
         floating["random"] = library.poses[picks].astype(np.float64)
         if len(library):
@@ -320,7 +338,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     def rate(outcomes: list[bool]) -> float:
         return float(np.mean(outcomes)) if outcomes else float("nan")
 
-    names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined")
+    names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined",
+             *SWAPPED_KINDS)
     table_names = [f"table_{name}" for name in ("predicted", "refined", "random", "topdown_centroid",
                                                 "topdown_centroid_refined")]
     return {**{f"{name}_lift_rate": rate(lifts[name]) for name in (*names, *table_names)},

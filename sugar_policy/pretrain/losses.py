@@ -409,7 +409,8 @@ def grasp_symmetric_pose(pose: torch.Tensor) -> torch.Tensor:
 
 def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, points_xyz: torch.Tensor,
                target_valid: torch.Tensor, target_pose: torch.Tensor,
-               symmetric: bool = True, neighbours: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+               symmetric: bool = True, neighbours: torch.Tensor | None = None,
+               position_weight: float = 1.0) -> dict[str, torch.Tensor]:
     """Grasp pose synthesis: per point, a "has a grasp" logit and a grasp pose.
 
     ``logit`` (B, N); ``offset`` (B, N, 3) from the point to the predicted grasp (TCP) position; ``rot6d``
@@ -431,7 +432,12 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
     same object, ``pretrain.batch.grasp_neighbour_index``), as Contact-GraspNet scores a prediction against the nearest
     of the grasps around its point. A point's label is the grasp whose contact is nearest, so neighbouring points
     often carry grasps tens of degrees apart; one target each asks the network for their mean, which grasps
-    nothing."""
+    nothing.
+
+    ``position_weight`` (default 1, SUGAR's plain L2) multiplies the squared error of the 3 position entries before
+    the mean over the 12 (another deviation): positions are in the cloud's normalised frame, so at weight 1 a 1 cm
+    error in a cloud of radius 0.5 m costs as much as a rotation error of about 1 degree; weight W makes it about
+    sqrt(W) degrees."""
     bce = F.binary_cross_entropy_with_logits(logit, target_valid.to(logit.dtype))
     valid = target_valid.to(torch.bool)
     if not bool(valid.any()):
@@ -448,9 +454,15 @@ def grasp_loss(logit: torch.Tensor, offset: torch.Tensor, rot6d: torch.Tensor, p
         rows = valid.nonzero()[:, 0]
         goal = target_pose[rows[:, None], neighbours[valid]]  # (P, K, 4, 4)
     goal = goal.to(pred.dtype)
-    error = ((pred[:, None] - goal[..., :3, :]) ** 2).mean(dim=(-2, -1))  # (P, K)
+    weight = torch.ones(4, dtype=pred.dtype, device=pred.device)
+    weight[3] = position_weight  # the last column of [R | t]
+
+    def pose_error(target: torch.Tensor) -> torch.Tensor:  # (P, K)
+        return (((pred[:, None] - target[..., :3, :]) ** 2) * weight).mean(dim=(-2, -1))
+
+    error = pose_error(goal)
     if symmetric:
-        error = torch.minimum(error, ((pred[:, None] - grasp_symmetric_pose(goal)[..., :3, :]) ** 2).mean(dim=(-2, -1)))
+        error = torch.minimum(error, pose_error(grasp_symmetric_pose(goal)))
     return {"bce": bce, "pose": error.min(dim=-1).values.mean()}
 
 

@@ -57,6 +57,10 @@ class PretrainLossConfig:
     grasp_neighbours: int = 1
     """Score each point's grasp pose against the nearest of the grasps of itself and its ``grasp_neighbours`` - 1
     nearest points with a grasp on the same object (1: its own grasp only, as SUGAR; not in SUGAR above 1)."""
+    grasp_position_weight: float = 1.0
+    """Weight of the grasp position's squared error (normalised units) beside the rotation's in the pose loss (1:
+    SUGAR's plain L2 over the 12 entries of [R | t], where 1 cm in a cloud of radius 0.5 m costs as much as about 1
+    degree; W: about sqrt(W) degrees; not in SUGAR above 1)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.mask_ratio < 1:
@@ -64,7 +68,7 @@ class PretrainLossConfig:
         if isinstance(self.grasp_neighbours, bool) or not isinstance(self.grasp_neighbours, int) \
                 or self.grasp_neighbours < 1:
             raise ValueError(f"grasp_neighbours must be an int >= 1, got {self.grasp_neighbours!r}")
-        for name in ("colour_weight", "reg_choice", *TASK_NAMES):
+        for name in ("colour_weight", "reg_choice", "grasp_position_weight", *TASK_NAMES):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
@@ -144,7 +148,8 @@ class PretrainObjective:
         if "gps" in out:
             gps = out["gps"]
             parts = grasp_loss(gps.logit, gps.offset, gps.rot6d, batch.points[..., :3], batch.grasp_valid,
-                               batch.grasp_pose, symmetric=c.symmetric_grasps, neighbours=batch.grasp_neighbours)
+                               batch.grasp_pose, symmetric=c.symmetric_grasps, neighbours=batch.grasp_neighbours,
+                               position_weight=c.grasp_position_weight)
             losses["gps"] = parts["bce"] + parts["pose"]
             scalars.update(gps_bce=float(parts["bce"].detach()), gps_pose=float(parts["pose"].detach()))
         if not losses:

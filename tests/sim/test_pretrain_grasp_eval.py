@@ -1,5 +1,6 @@
 """``pretrain-eval``'s grasp test in the simulator: the shipped checkpoint's predicted grasps, the same refined on
-the cloud, random library grasps, the library grasps nearest to the predicted ones and two top-down controls, each
+the cloud, random library grasps, the library grasps nearest to the predicted ones, two top-down controls and the
+predictions with their rotation or position swapped for the control's, each
 tried in a close-and-lift on generated single objects, floating and on the table."""
 
 import numpy as np
@@ -37,7 +38,8 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
     rates = grasp_lift_rates(model, CorpusArrays(root), GroupingSpec(mc.num_points, mc.num_groups, mc.group_size),
                              config, "cpu")
     assert rates["objects"] == 2 and rates["predicted_trials"] == 6 and rates["random_trials"] == 6
-    names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined")
+    names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined",
+             "predicted_rotation_at_centroid", "topdown_at_predicted_position")
     for name in (f"{n}_lift_rate" for n in names):
         assert 0 <= rates[name] <= 1
     assert rates["random_lift_rate"] > 0  # most antipodal library grasps lift (0.82 on the default held-out split)

@@ -30,6 +30,7 @@ from sugar_policy.pretrain.losses import (
     rotation_from_6d,
     rotation_to_6d,
 )
+from sugar_policy.pretrain.objective import PretrainLossConfig
 
 
 def generator(seed: int = 0) -> torch.Generator:
@@ -381,6 +382,23 @@ def test_grasp_pose_loss_against_a_loop_and_with_no_grasp():
     assert none["pose"].item() == 0.0
     (none["pose"] + out["pose"]).backward()
     assert offset.grad is not None and rot6d.grad is not None and torch.all(offset.grad[~valid] == 0)
+
+
+def test_the_position_weight_scales_only_the_position_entries_of_the_pose_error():
+    g, xyz, pose, valid = grasp_case(13)
+    logit = torch.randn(2, 6, generator=g, dtype=torch.float64)
+    rot6d = rotation_to_6d(pose[..., :3, :3])  # rotations exact: the error is all position
+    offset = pose[..., :3, 3] - xyz + 0.01 * torch.randn(2, 6, 3, generator=g, dtype=torch.float64)
+    at_one = grasp_loss(logit, offset, rot6d, xyz, valid, pose)["pose"].item()
+    assert at_one > 0
+    assert grasp_loss(logit, offset, rot6d, xyz, valid, pose, position_weight=50.0)["pose"].item() == \
+        pytest.approx(50 * at_one, rel=1e-9)
+    offset = pose[..., :3, 3] - xyz  # positions exact: the error is all rotation, whatever the weight
+    rot6d = torch.randn(2, 6, 6, generator=g, dtype=torch.float64)
+    assert grasp_loss(logit, offset, rot6d, xyz, valid, pose, position_weight=50.0)["pose"].item() == \
+        pytest.approx(grasp_loss(logit, offset, rot6d, xyz, valid, pose)["pose"].item(), rel=1e-9)
+    with pytest.raises(ValueError, match="grasp_position_weight"):
+        PretrainLossConfig(grasp_position_weight=-1.0)
 
 
 def test_grasp_pose_loss_takes_the_nearest_candidate_and_one_candidate_is_the_plain_loss():

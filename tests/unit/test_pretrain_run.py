@@ -20,7 +20,13 @@ from sugar_policy.model.config import PRESETS, TextConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.model.pretrained import RunLayout, load_matching_parameters
 from sugar_policy.pretrain.batch import SamplePrepConfig
-from sugar_policy.pretrain.evaluate import PretrainEvalConfig, evaluate_pretrained, format_report, target_group
+from sugar_policy.pretrain.evaluate import (
+    PretrainEvalConfig,
+    evaluate_pretrained,
+    format_report,
+    swapped_grasps,
+    target_group,
+)
 from sugar_policy.pretrain.masks import mask_iou, mask_iou_rows
 from sugar_policy.pretrain.metrics import average_precision, picked_object_hits
 from sugar_policy.pretrain.objective import PretrainLossConfig
@@ -201,6 +207,20 @@ def test_stage_one_can_train_masked_points_alone(corpus, tmp_path):
     with pytest.raises(ValueError, match="stage 1 trains nothing"):
         replace(config, stage1_tasks=("cml",), loss=PretrainLossConfig(cml=0.0))
     assert replace(config, stage1_share=0.0, stage1_tasks=("cml",), loss=PretrainLossConfig(cml=0.0))
+
+
+def test_swapped_grasps_take_the_rotation_of_one_grasp_and_the_position_of_the_other():
+    predicted, topdown = torch.randn(3, 4, 4).double().numpy(), torch.randn(3, 4, 4).double().numpy()
+    swapped = swapped_grasps(predicted, topdown)
+    at_centroid, at_predicted = swapped["predicted_rotation_at_centroid"], swapped["topdown_at_predicted_position"]
+    for k in range(3):
+        assert (at_centroid[k, :3, :3] == predicted[k, :3, :3]).all()
+        assert (at_centroid[k, :3, 3] == topdown[k, :3, 3]).all()
+        assert (at_predicted[k, :3, :3] == topdown[k, :3, :3]).all()
+        assert (at_predicted[k, :3, 3] == predicted[k, :3, 3]).all()
+    before = predicted.copy()
+    at_centroid[0, 0, 0] = 99.0
+    assert (predicted == before).all()  # copies: the caller's grasps stay as they were
 
 
 def test_average_precision_and_iou_by_hand():
