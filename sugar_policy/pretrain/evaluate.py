@@ -305,11 +305,12 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
         on_table = library.transformed(resting)
         feasible = np.flatnonzero(collision_free_in_scene(on_table, [], table_z=TABLE_TOP_Z))
         normals = cloud_normals(xyz)
-        world = {"predicted": candidates[:count],  # the world frame of the sample, as the model sees it
+        predicted = candidates[:count]
+        world = {"predicted": predicted,  # the world frame of the sample, as the model sees it
                  "refined": refine_grasps(candidates, xyz, count, normals=normals),
                  "topdown_centroid": topdown,
                  "topdown_centroid_refined": refine_grasps(topdown, xyz, count, normals=normals),
-                 **swapped_grasps(candidates[:count], topdown)}
+                 **swapped_grasps(predicted, topdown)}
         floating = {name: to_object @ poses for name, poses in world.items()}  # every kind in the object's frame
         floating["random"] = library.poses[picks].astype(np.float64)
         if len(library):
