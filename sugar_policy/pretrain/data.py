@@ -41,9 +41,13 @@ SOURCE_OF = {"single": "single", "multi": "multi", "grasp": "multi"}
 
 
 class CorpusArrays:
-    """Every sample of one corpus in memory: the shards' arrays concatenated, metadata parsed."""
+    """Every sample of one corpus in memory: the shards' arrays concatenated, metadata parsed. With
+    ``grasp_min_width`` > 0 (m), points whose grasp label is narrower (the distance between its two contacts) carry
+    no grasp label."""
 
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, grasp_min_width: float = 0.0):
+        if not grasp_min_width >= 0:
+            raise ValueError(f"grasp_min_width must be >= 0 (m), got {grasp_min_width!r}")
         self.root = Path(root)
         info = read_corpus_info(self.root)
         self.info = info
@@ -61,6 +65,9 @@ class CorpusArrays:
                 points.append(file["points"][()])
                 instances.append(file["instance_id"][()])
                 index = file["grasp_index"][()]
+                if grasp_min_width > 0:
+                    narrow = file["grasp_widths"][()] < grasp_min_width
+                    index = np.where((index >= 0) & ~narrow[np.maximum(index, 0)], index, -1)
                 grasp_index.append(np.where(index >= 0, index + table_rows, -1).astype(np.int32))
                 table = file["grasp_poses"][()]
                 poses.append(table)

@@ -83,6 +83,11 @@ class PretrainConfig:
     """Samples of each validation corpus scored at every checkpoint (0: no validation)."""
     min_instance_points: int = 32
     """Instances with fewer points are no segmentation targets (SUGAR: 32)."""
+    grasp_min_width: float = 0.0
+    """Training's grasp labels narrower than this (m, the distance between the two contacts) are dropped: points
+    whose nearest library grasp is that narrow carry no grasp, so the grasp logits learn to avoid them (measured on
+    training objects, README "Grasp width": random library grasps under 2 cm wide lift about half as often as wider
+    ones). Not in SUGAR, whose labels are grasps that succeeded in simulation; 0: every label."""
     expressions_per_scene: int = 1
     """Referring expressions grounded per multi-object scene and step (decoder passes on one shared encoding)."""
     places_per_scene: int = 0
@@ -122,6 +127,12 @@ class PretrainConfig:
             raise ValueError(f"stage1_share must be in [0, 1], got {self.stage1_share}")
         if len(self.mix) != 3 or min(self.mix) < 0 or sum(self.mix) == 0:
             raise ValueError(f"mix must be three counts >= 0 with a positive sum, got {self.mix}")
+        if self.grasp_min_width:
+            from sugar_envs.scenes.grasps import PANDA_MAX_OPENING  # fcl and trimesh: only when asked for
+
+            if not 0 < self.grasp_min_width < PANDA_MAX_OPENING:
+                raise ValueError(f"grasp_min_width must be in [0, {PANDA_MAX_OPENING}) m (the hand's opening), got "
+                                 f"{self.grasp_min_width}")
         for name in ("val_samples", "min_instance_points"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -279,7 +290,8 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
         config = replace(config, heads=replace(config.heads, image_teacher_dim=dim))
     config = replace(config, heads=replace(config.heads, place=config.places_per_scene > 0))
     resume = check_resumable(layout, config, resume, load_saved=saved_pretrain_config)
-    train_corpora = {name: CorpusArrays(sub_corpus(config.data, name)) for name in ("single", "multi")}
+    train_corpora = {name: CorpusArrays(sub_corpus(config.data, name), config.grasp_min_width)
+                     for name in ("single", "multi")}
     if config.image_teacher is not None:
         from sugar_policy.pretrain.image_teacher import load_image_features
 

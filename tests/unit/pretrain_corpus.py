@@ -38,12 +38,13 @@ def scene(rng: np.random.Generator, index: int, objects: int, points: int = 4096
     valid = (ids > 0) & (rng.random(points) < 0.3)
     pose = np.tile(np.eye(4, dtype=np.float32), (points, 1, 1))
     pose[valid, :3, 3] = xyz[valid] + 0.01
+    widths = 0.005 + 0.005 * (np.arange(points) % 10)  # 0.5 to 5 cm, so a width filter has labels to drop
     kind = "single" if objects == 1 else "multi"
     return {"points": np.c_[xyz, rgb].astype(np.float32), "instance_id": ids, "objects": described,
             "expressions": [(f"the {o['colour']} {o['category']}", o["instance_id"]) for o in described][:2]
             if kind == "multi" else [],
             "caption": ", ".join(o["description"] for o in described) + " on a table",
-            "grasps": {"valid": valid, "pose": pose, "width": np.where(valid, 0.04, 0).astype(np.float32)},
+            "grasps": {"valid": valid, "pose": pose, "width": np.where(valid, widths, 0).astype(np.float32)},
             "camera_poses": np.eye(4, dtype=np.float32)[None], "kind": kind, "split": "train", "index": index,
             "seed": 0}
 

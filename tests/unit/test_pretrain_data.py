@@ -65,6 +65,22 @@ def test_corpus_arrays_match_the_reader(corpus):
     assert len(arrays) == i + 1 == 8
 
 
+def test_a_grasp_width_filter_drops_exactly_the_narrow_labels(corpus):
+    arrays = CorpusArrays(corpus / "multi", grasp_min_width=0.02)
+    dropped = kept = 0
+    for i, sample in enumerate(read_samples(corpus / "multi")):
+        grasps = sample["grasps"]
+        wide = grasps["valid"] & (grasps["width"] >= 0.02)
+        mine = arrays.sample(i)["grasps"]
+        np.testing.assert_array_equal(mine["valid"], wide)
+        np.testing.assert_array_equal(mine["pose"][wide], grasps["pose"][wide])
+        dropped += int((grasps["valid"] & ~wide).sum())
+        kept += int(wide.sum())
+    assert dropped > 0 and kept > 0
+    with pytest.raises(ValueError, match="grasp_min_width"):
+        CorpusArrays(corpus / "multi", grasp_min_width=-0.01)
+
+
 def test_a_missing_sub_corpus_is_named(tmp_path):
     with pytest.raises(ValueError, match="no sub-corpus 'single'"):
         sub_corpus(tmp_path, "single")

@@ -189,9 +189,20 @@ def test_cli_refuses_bad_options(corpus, tmp_path, capsys):
     assert "stage1_share" in capsys.readouterr().err
     assert main(["pretrain", "--data", str(corpus), "--out", str(tmp_path / "r"), "--stage1-tasks", "mpm", "gps"]) == 2
     assert "stage1_tasks" in capsys.readouterr().err
+    for width in ("0.08", "-0.01"):
+        assert main(["pretrain", "--data", str(corpus), "--out", str(tmp_path / "r"), "--grasp-min-width", width]) == 2
+        assert "grasp_min_width" in capsys.readouterr().err
     assert main(["pretrain", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r2")]) == 2
     assert "no sub-corpus" in capsys.readouterr().err
     assert not (tmp_path / "r2").exists()
+
+
+def test_a_grasp_width_filter_trains_and_is_saved(corpus, tmp_path):
+    config = replace(config_for(corpus, tmp_path / "wide"), grasp_min_width=0.02)
+    pretrain(config)
+    with open(RunLayout(config.out).metrics) as handle:
+        assert [r["gps"] != "" for r in csv.DictReader(handle)].count(True) >= 1  # grasp batches still train
+    assert saved_pretrain_config(Path(config.out)).grasp_min_width == 0.02
 
 
 def test_stage_one_can_train_masked_points_alone(corpus, tmp_path):
