@@ -13,7 +13,7 @@ width chosen on them says nothing about the held-out ones). Each object's librar
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -125,10 +125,9 @@ def main(argv: list[str] | None = None) -> dict:
     print(format_table(rows))
     print(f"{len(trials)} trials on {config.objects - len(without)} objects; {len(without)} drawn objects have no "
           f"library grasp")
-    report = {"config": {k: getattr(config, k) for k in config.__dataclass_fields__}, "bins": rows,
+    report = {"config": asdict(config), "bins": rows,
               "lift_rate": float(np.mean([t["lifted"] for t in trials])) if trials else None,
               "objects_without_grasps": without, "trials": trials}
-    report["config"]["edges"] = list(config.edges)
     write_json_atomic(Path(config.out), report)
     return report
 
