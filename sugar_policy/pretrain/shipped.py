@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 WEIGHTS_ROOT = Path(__file__).resolve().parent.parent / "weights"
-SHIPPED = {name: name for name in ("sugar-cpu", "sugar-cpu-places", "sugar-cpu-choice")}
+SHIPPED = {name: name for name in ("sugar-cpu", "sugar-cpu-places", "sugar-cpu-choice", "sugar-cpu-grasp")}
 """Name -> folder under ``sugar_policy/weights``."""
 PROVENANCE_FILE = "provenance.json"
 
