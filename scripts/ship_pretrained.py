@@ -23,10 +23,13 @@ from sugar_policy.model.pretrained import PRETRAINED_FILE, WEIGHTS_FILE, RunLayo
 from sugar_policy.pretrain.run import load_pretrained_model
 from sugar_policy.pretrain.shipped import PROVENANCE_FILE, SHIPPED, WEIGHTS_ROOT, sha256_of
 
+READ_SUB_CORPORA = tuple(f"{part}{kind}" for part in ("", "val-", "heldout-") for kind in ("single", "multi"))
+"""What pre-training (training, validation) and ``pretrain-eval`` read; other folders beside them go unsummarised."""
+
 
 def corpus_summary(data: Path) -> dict:
     summary = {}
-    for sub in sorted(p for p in data.iterdir() if (p / "corpus.json").exists()):
+    for sub in sorted(data / name for name in READ_SUB_CORPORA if (data / name / "corpus.json").exists()):
         info = json.loads((sub / "corpus.json").read_text())
         summary[sub.name] = {"seed": info["seed"], "count": info["count"], "options": info["options"],
                              "catalogue": info["catalogue"], "commit": info.get("commit")}

@@ -377,11 +377,17 @@ def test_shipping_a_run_writes_fp16_weights_with_their_hash_and_provenance(run, 
     evaluation = tmp_path / "eval.json"
     evaluate_pretrained(PretrainEvalConfig(checkpoint=str(run), data=str(corpus), out=str(evaluation), samples=2,
                                            grasp_objects=0, device="cpu"))
-    target = script.ship(run, "sugar-cpu", evaluation, "abc123", ["sugar-bc pretrain ..."], 12.5,
-                         notes=["a test run"], root=tmp_path / "weights")
+    stray = corpus / "multi-3k"  # a sub-corpus beside the read ones, which training never saw
+    stray.symlink_to(corpus / "multi")
+    try:
+        target = script.ship(run, "sugar-cpu", evaluation, "abc123", ["sugar-bc pretrain ..."], 12.5,
+                             notes=["a test run"], root=tmp_path / "weights")
+    finally:
+        stray.unlink()
     record = json.loads((target / "provenance.json").read_text())
     assert record["sha256"] == sha256_of(target / "model.safetensors") and record["notes"] == ["a test run"]
     assert record["steps"] == 6 and record["commit"] == "abc123" and {"single", "multi"} <= set(record["corpus"])
+    assert "multi-3k" not in record["corpus"]
     assert {t.dtype for t in load_file(target / "model.safetensors").values() if t.is_floating_point()} == {
         torch.float16}
     shipped, original = load_pretrained_model(target), load_pretrained_model(run)
