@@ -1,8 +1,9 @@
 """Pre-trained checkpoints shipped inside the package, loadable by name (``--init sugar-cpu``).
 
-Each is a folder under ``sugar_policy/weights/`` with ``model.safetensors`` (fp16), ``pretrained.json`` (the
-configs) and ``provenance.json`` (the commands, corpus, steps, commit, the weights' SHA-256 and the evaluation
-numbers); ``tests/unit/test_shipped_weights.py`` checks the hash and that the weights load into the policy.
+Each is a folder under ``sugar_policy/weights/`` with ``model.safetensors`` (fp16 but the modules its provenance's
+``float32`` lists), ``pretrained.json`` (the configs) and ``provenance.json`` (the commands, corpus, steps, commit,
+the weights' SHA-256 and the evaluation numbers); ``tests/unit/test_shipped_weights.py`` checks the hash and that the
+weights load into the policy.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ import json
 from pathlib import Path
 
 WEIGHTS_ROOT = Path(__file__).resolve().parent.parent / "weights"
-SHIPPED = {name: name for name in ("sugar-cpu", "sugar-cpu-places", "sugar-cpu-choice", "sugar-cpu-grasp")}
+SHIPPED = {name: name for name in ("sugar-cpu", "sugar-cpu-places", "sugar-cpu-choice", "sugar-cpu-grasp",
+                                   "sugar-cpu-grasp-12k")}
 """Name -> folder under ``sugar_policy/weights``."""
 PROVENANCE_FILE = "provenance.json"
 

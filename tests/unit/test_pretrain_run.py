@@ -365,7 +365,7 @@ def test_a_frozen_patch_embedding_keeps_its_starting_weights(corpus, run, tmp_pa
         replace(config_for(corpus, tmp_path / "bad"), freeze=("encoder.",))
 
 
-def test_shipping_a_run_writes_fp16_weights_with_their_hash_and_provenance(run, corpus, tmp_path):
+def test_shipping_a_run_writes_fp16_weights_but_fp32_prefixes_with_their_hash_and_provenance(run, corpus, tmp_path):
     import importlib.util
 
     from sugar_policy.pretrain.shipped import sha256_of
@@ -393,6 +393,26 @@ def test_shipping_a_run_writes_fp16_weights_with_their_hash_and_provenance(run, 
     shipped, original = load_pretrained_model(target), load_pretrained_model(run)
     key = "encoder.blocks.0.attn.q.weight"
     assert torch.equal(shipped.state_dict()[key], original.state_dict()[key].half().float())
+    assert record["float32"] == []
+    kept = script.ship(run, "sugar-cpu", evaluation, "abc123", ["x"], 1.0, root=tmp_path / "mixed",
+                       fp32=["encoder", "grasp_head"])
+    stored = load_file(kept / "model.safetensors")
+    for name, tensor in stored.items():
+        if tensor.is_floating_point():
+            in_fp32 = name.split(".")[0] in ("encoder", "grasp_head") or name.startswith("decoder.norm.")
+            assert tensor.dtype == (torch.float32 if in_fp32 else torch.float16), name
+    assert json.loads((kept / "provenance.json").read_text())["float32"] == ["encoder", "grasp_head"]
+    mixed = load_pretrained_model(kept)
+    for name, tensor in original.state_dict().items():  # fp32 tensors exact, the encoder's shared norm with them
+        exact = name.split(".")[0] in ("encoder", "grasp_head") or name.startswith("decoder.norm.")
+        expected = tensor if exact or not tensor.is_floating_point() else tensor.half().float()
+        assert torch.equal(mixed.state_dict()[name], expected), name
+    with pytest.raises(ValueError, match=r"--fp32 \['encoders'\] match no tensor"):
+        script.ship(run, "sugar-cpu", evaluation, "abc123", ["x"], 1.0, root=tmp_path / "typo", fp32=["encoders"])
+    with pytest.raises(ValueError, match="bytes, over the"):
+        script.ship(run, "sugar-cpu", evaluation, "abc123", ["x"], 1.0, root=tmp_path / "big", fp32=["encoder"],
+                    max_bytes=1000)
+    assert not (tmp_path / "typo").exists() and not (tmp_path / "big" / "sugar-cpu").exists()
     stale = json.loads(evaluation.read_text())
     stale["meta"]["step"] = 3
     evaluation.write_text(json.dumps(stale))
