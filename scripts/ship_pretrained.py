@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_model
+from safetensors.torch import save_file
 
 from sugar_envs.files import write_json_atomic
 from sugar_policy.model.pretrained import (
@@ -49,6 +49,19 @@ def halve_except(model: torch.nn.Module, keep: tuple[str, ...]) -> None:
             for tensor in [*module.parameters(recurse=False), *module.buffers(recurse=False)]:
                 if tensor.is_floating_point() and tensor.data_ptr() not in kept:
                     tensor.data = tensor.data.half()
+
+
+def unshared_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The model's state dict with each tensor it holds under several names kept once, under the first of them in
+    sorted order (the name ``save_model`` keeps; ``load_model`` fills in the others). ``save_model`` also records
+    the dropped names in the file's metadata, whose order changes from process to process, so two ships of the same
+    weights would differ in their bytes and hash; this file has no metadata."""
+    state, seen = {}, {}
+    for name, tensor in sorted(model.state_dict().items()):
+        if tensor.data_ptr() not in seen:
+            seen[tensor.data_ptr()] = name
+            state[name] = tensor.contiguous()
+    return state
 
 
 def corpus_summary(data: Path) -> dict:
@@ -84,7 +97,7 @@ def ship(run: str | Path, name: str, evaluation_file: str | Path, commit: str, c
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     halve_except(model, fp32)
-    save_model(model, str(tmp / WEIGHTS_FILE))
+    save_file(unshared_state(model), str(tmp / WEIGHTS_FILE))
     (tmp / WEIGHTS_FILE).chmod(0o644)  # readable by whoever installs the package
     if (size := (tmp / WEIGHTS_FILE).stat().st_size) > max_bytes:
         shutil.rmtree(tmp)

@@ -5,6 +5,7 @@ resumed run equal to an uninterrupted one, strict config reload, loading into th
 import csv
 import itertools
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -363,6 +364,28 @@ def test_a_frozen_patch_embedding_keeps_its_starting_weights(corpus, run, tmp_pa
     assert not (tmp_path / "typo").exists()
     with pytest.raises(ValueError, match="dotted parameter-name prefixes"):
         replace(config_for(corpus, tmp_path / "bad"), freeze=("encoder.",))
+
+
+def test_shipping_the_same_run_twice_writes_the_same_bytes(run, corpus, tmp_path):
+    """Under two hash seeds, as two shells would run it: the file's header names the shared tensors in a fixed
+    order, so the hash a provenance records is the one a re-ship gives."""
+    import subprocess
+    import sys
+
+    from sugar_policy.pretrain.shipped import sha256_of
+
+    evaluation = tmp_path / "eval.json"
+    evaluate_pretrained(PretrainEvalConfig(checkpoint=str(run), data=str(corpus), out=str(evaluation), samples=2,
+                                           grasp_objects=0, device="cpu"))
+    scripts = Path(__file__).resolve().parents[2] / "scripts"
+    hashes = []
+    for seed in ("0", "3"):
+        code = (f"import sys; sys.path.insert(0, {str(scripts)!r}); from ship_pretrained import ship; "
+                f"ship({str(run)!r}, 'sugar-cpu', {str(evaluation)!r}, 'abc', ['x'], 1.0, "
+                f"root=__import__('pathlib').Path({str(tmp_path / seed)!r}), fp32=['encoder'])")
+        subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONHASHSEED": seed})
+        hashes.append(sha256_of(tmp_path / seed / "sugar-cpu" / "model.safetensors"))
+    assert hashes[0] == hashes[1]
 
 
 def test_shipping_a_run_writes_fp16_weights_but_fp32_prefixes_with_their_hash_and_provenance(run, corpus, tmp_path):
