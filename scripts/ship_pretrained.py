@@ -97,19 +97,19 @@ def ship(run: str | Path, name: str, evaluation_file: str | Path, commit: str, c
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     halve_except(model, fp32)
-    save_file(unshared_state(model), str(tmp / WEIGHTS_FILE))
-    (tmp / WEIGHTS_FILE).chmod(0o644)  # readable by whoever installs the package
-    if (size := (tmp / WEIGHTS_FILE).stat().st_size) > max_bytes:
+    weights = tmp / WEIGHTS_FILE
+    save_file(unshared_state(model), str(weights))
+    weights.chmod(0o644)  # readable by whoever installs the package
+    if (size := weights.stat().st_size) > max_bytes:
         shutil.rmtree(tmp)
         raise ValueError(f"the weights take {size} bytes, over the {max_bytes} a shipped checkpoint may: "
                          f"keep fewer tensors in fp32 than {list(fp32)}")
     marker = json.loads((model.source / PRETRAINED_FILE).read_text())
     write_json_atomic(tmp / PRETRAINED_FILE, marker)
-    weights = tmp / WEIGHTS_FILE
     write_json_atomic(tmp / PROVENANCE_FILE, {
         "name": name, "commands": list(commands), "commit": commit, "steps": model.step,
         "wall_seconds": wall_seconds, "notes": list(notes), "sha256": sha256_of(weights),
-        "bytes": weights.stat().st_size, "dtype": "float16",
+        "bytes": size, "dtype": "float16",
         "float32": list(fp32), "parameters": sum(p.numel() for p in model.parameters()),
         "corpus": corpus_summary(Path(config["pretrain"]["data"])), "pretrain_config": config["pretrain"],
         "model_config": config["model"], "evaluation": {k: evaluation[k] for k in
