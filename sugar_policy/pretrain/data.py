@@ -32,6 +32,7 @@ from sugar_envs.scenes.expressions import MIN_VISIBLE_POINTS, Place, objects_of,
 from sugar_envs.scenes.shards import SHARD_DIR, CorpusError, _open_shard, read_corpus_info, shard_path
 from sugar_policy.model.grouping import group_cloud
 from sugar_policy.pretrain.batch import PreparedSample, SamplePrepConfig, grasp_neighbour_index, prepare_sample
+from sugar_policy.pretrain.recolour import recolour_sample, rendered_colours
 from sugar_policy.pretrain.text_bank import TextBank
 
 KINDS = ("single", "multi", "grasp")
@@ -136,14 +137,18 @@ class PretrainDataset(Dataset):
     """Global index ``k`` over the kinds: [single samples | multi samples | multi samples as grasp batches].
 
     Item ``k`` is one prepared sample (a dict of numpy arrays and strings); its random draws (plane kept or not,
-    rotation, the description, the expressions and the places) come from (seed, epoch, k), so an epoch is
-    repeatable."""
+    rotation, the description, the expressions and the places, and with ``recolour`` > 0 a single object's paint,
+    ``sugar_policy.pretrain.recolour``) come from (seed, epoch, k), so an epoch is repeatable."""
 
     def __init__(self, corpora: dict[str, CorpusArrays], bank: TextBank, grouping: GroupingSpec,
                  prep: SamplePrepConfig, seed: int, min_instance_points: int = 32, deterministic: bool = False,
                  expressions_per_scene: int = 1, places_per_scene: int = 0, place_kinds: tuple[str, ...] = ("side",),
-                 grasp_neighbours: int = 1):
+                 grasp_neighbours: int = 1, recolour: float = 0.0):
         self.corpora, self.bank, self.grouping, self.prep = corpora, bank, grouping, prep
+        self.recolour = recolour
+        single = corpora.get("single")
+        self.rendered = (rendered_colours(single.points, single.instance_id, single.meta)
+                         if recolour > 0 and single is not None else None)
         self.grasp_neighbours = grasp_neighbours
         self.expressions_per_scene, self.places_per_scene = expressions_per_scene, places_per_scene
         self.place_kinds = place_kinds
@@ -179,6 +184,12 @@ class PretrainDataset(Dataset):
         raw = self.corpora[SOURCE_OF[kind]].sample(i)
         epoch = 0 if self.deterministic else self.epoch
         rng = np.random.default_rng([self.seed, epoch, k])
+        descriptions = raw["objects"][0]["descriptions"] if kind == "single" else []
+        if kind == "single" and self.rendered is not None:
+            # a stream of its own: the other draws stay those of a run without recolouring
+            paint_rng = np.random.default_rng([self.seed, epoch, k, 1])
+            if paint_rng.random() < self.recolour:
+                raw, descriptions = recolour_sample(raw, self.rendered, paint_rng)
         prepared = prepare_sample(raw, self.prep, rng)
         centre_idx, group_idx = group_cloud(prepared.points[:, :3].astype(np.float64), self.grouping.num_groups,
                                             self.grouping.group_size)
@@ -194,7 +205,6 @@ class PretrainDataset(Dataset):
         if image_features is not None:
             item["image_teacher"] = image_features[i]
         if kind == "single":
-            descriptions = raw["objects"][0]["descriptions"]
             item["teacher"] = self.bank.sentence(descriptions[int(rng.integers(len(descriptions)))])
             return item
         item["teacher"] = self.bank.sentence(raw["caption"])

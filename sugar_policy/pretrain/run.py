@@ -42,6 +42,7 @@ from sugar_policy.pretrain.data import (
 )
 from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel
 from sugar_policy.pretrain.objective import STAGE1_TASKS, PretrainLossConfig, PretrainObjective
+from sugar_policy.pretrain.recolour import recolour_strings
 from sugar_policy.pretrain.text_bank import TextBank
 from sugar_policy.strict import reject_unknown_keys
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig, init_distributed
@@ -97,6 +98,10 @@ class PretrainConfig:
     """Kinds of place phrase: ``side`` (``the place left of the red cup``; needs ``--prep.no-rotate``: the phrases
     name sides in the robot's frame, which a rotated cloud no longer has) and ``far_side`` (``the place on the far
     side of the red cup from the duck``, in any frame)."""
+    recolour: float = 0.0
+    """Probability that a single-object sample is painted another colour of the table (never a combination the
+    held-out split keeps), its description changed to match, so that cross-modal learning tells a category apart
+    from its colour (``sugar_policy.pretrain.recolour``). Not in SUGAR; 0: never."""
     init: str | None = None
     """Start from the weights of this pre-training run, checkpoint or shipped name instead of random ones (to go on
     pre-training with another recipe or corpus); its model and heads must be this run's. None: random."""
@@ -137,6 +142,9 @@ class PretrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+        if isinstance(self.recolour, bool) or not isinstance(self.recolour, (int, float)) \
+                or not 0 <= self.recolour <= 1:
+            raise ValueError(f"recolour must be a probability in [0, 1], got {self.recolour!r}")
         value = self.expressions_per_scene
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"expressions_per_scene must be an int >= 1, got {value!r}")
@@ -265,13 +273,17 @@ def saved_pretrain_config(root: Path) -> PretrainConfig:
     return PretrainConfig.from_dict(json.loads(RunLayout(root).config.read_text())["pretrain"])
 
 
-def corpus_strings(corpora: list[CorpusArrays], prompts: list[str], place_kinds: tuple[str, ...] = ()
-                   ) -> tuple[set[str], set[str]]:
+def corpus_strings(corpora: list[CorpusArrays], prompts: list[str], place_kinds: tuple[str, ...] = (),
+                   recoloured: CorpusArrays | None = None) -> tuple[set[str], set[str]]:
+    """(teacher sentences, expressions) of the corpora, with every description a recolouring of ``recoloured``'s
+    objects can give."""
     sentences, expressions = set(prompts), set()
     for arrays in corpora:
         more, exprs = arrays.strings(place_kinds)
         sentences |= more
         expressions |= exprs
+    if recoloured is not None:
+        sentences |= recolour_strings([obj for meta in recoloured.meta for obj in meta["objects"]])
     return sentences, expressions
 
 
@@ -303,7 +315,9 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     prompts = category_prompts(train_corpora["single"].root)
     encoder = build_text_encoder(config.text)
     bank = TextBank.build(*corpus_strings([*train_corpora.values(), *val_corpora.values()], prompts,
-                                          place_kinds=config.trained_place_kinds), config.text, encoder=encoder)
+                                          place_kinds=config.trained_place_kinds,
+                                          recoloured=train_corpora["single"] if config.recolour else None),
+                          config.text, encoder=encoder)
     if bank.feature_dim != config.heads.text_teacher_dim:
         config = replace(config, heads=replace(config.heads, text_teacher_dim=bank.feature_dim))
     model_config = model_config_of(config, encoder.feature_dim)
@@ -312,7 +326,7 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     dataset = PretrainData(config, train_corpora, bank, grouping, config.prep, config.trainer.seed,
                            config.min_instance_points, expressions_per_scene=config.expressions_per_scene,
                            places_per_scene=config.places_per_scene, place_kinds=config.place_kinds,
-                           grasp_neighbours=config.loss.grasp_neighbours)
+                           grasp_neighbours=config.loss.grasp_neighbours, recolour=config.recolour)
     validator = (Validator(val_corpora, bank, grouping, config, prompts) if val_corpora and rank == 0 else None)
     if config.freeze:  # a prefix that names nothing is an error before the run directory is written
         freeze_parameters(SugarPretrainModel(model_config, config.heads), config.freeze)
