@@ -216,9 +216,12 @@ def run_pretrain(command: PretrainCommand) -> int:
 
 
 def run_pretrain_eval(config: PretrainEvalConfig) -> int:
-    from sugar_policy.pretrain.evaluate import evaluate_pretrained, format_report
+    from sugar_policy.pretrain.evaluate import evaluate_pretrained, format_recognition_errors, format_report
 
-    print(format_report(evaluate_pretrained(config)))
+    report = evaluate_pretrained(config)
+    print(format_report(report))
+    if errors := format_recognition_errors(report):
+        print(errors)
     print(f"wrote {config.out}")
     return 0
 

@@ -36,7 +36,7 @@ for a model with the place head, and ``meta``.
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -145,6 +145,7 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     totals = MetricTotals()
     unseen = heldout_categories(single.root)
     prompt_features = torch.stack([bank.sentence(p) for p in prompts]).to(device)
+    answered = {group: [] for group in groups}  # (category, colour, top-1 answer) of each recognised object
     with torch.no_grad(), torch.random.fork_rng(devices=[]):
         torch.manual_seed(VALIDATION_SEED)
         for chunk, batch, _ in tqdm(list(batches(dataset, "single", config.samples, config.batch_size)),
@@ -154,8 +155,11 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
             for group in groups:
                 chosen = [i for i, c in enumerate(cats) if object_group(c, unseen, config.split) == group]
                 if chosen:
-                    recognition(model, subset(batch, chosen).to(device), prompt_features, labels[chosen], totals,
-                                prefix=group)
+                    answers = recognition(model, subset(batch, chosen).to(device), prompt_features, labels[chosen],
+                                          totals, prefix=group)
+                    for i, answer in zip(chosen, answers.tolist(), strict=True):
+                        obj = single.meta[chunk[i]]["objects"][0]
+                        answered[group].append((obj["category"], obj["colour"], categories[answer]))
         start = dataset.offsets["multi"][0]
         for chunk, batch, items in tqdm(batches(dataset, "multi", config.samples, config.batch_size),
                                         total=-(-min(config.samples, dataset.offsets["multi"][1]) // config.batch_size),
@@ -171,6 +175,7 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
             "chance_top1": 1 / len(categories), "chance_top5": min(1.0, 5 / len(categories)),
             **{f"{g}_samples": len(totals.values.get(f"{g}_top1", [])) for g in groups},
         },
+        "recognition_errors": {group: recognition_errors(answered[group]) for group in groups},
         "grounding": {"acc_25": totals.mean("grounding_acc_25"), "acc_50": totals.mean("grounding_acc_50"),
                       "miou": totals.mean("grounding_iou"), "pick": totals.mean("grounding_pick"),
                       **{f"{name}_snapped": totals.mean(f"grounding_{name}_snapped") for name in ("acc_25", "acc_50")},
@@ -191,6 +196,31 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
     }
     write_json_atomic(Path(config.out), report)
     return report
+
+
+def recognition_errors(answered: list[tuple[str, str, str]]) -> list[dict]:
+    """Per (category, colour) of the recognised objects that have a wrong top-1 answer: samples, wrong answers and
+    what they were named (most often first), the objects with the most wrong answers first."""
+    samples = Counter((category, colour) for category, colour, _ in answered)
+    named: dict[tuple[str, str], Counter] = {}
+    for category, colour, answer in answered:
+        if answer != category:
+            named.setdefault((category, colour), Counter())[answer] += 1
+    rows = [{"category": category, "colour": colour, "samples": samples[category, colour],
+             "wrong": sum(names.values()), "named": dict(names.most_common())}
+            for (category, colour), names in named.items()]
+    return sorted(rows, key=lambda row: (-row["wrong"], row["category"], row["colour"]))
+
+
+def format_recognition_errors(report: dict, rows: int = 5) -> str:
+    """The objects recognised wrong most often, per group: ``blob/white 20 of 141: block 10, domino 9``."""
+    lines = []
+    for group, errors in report.get("recognition_errors", {}).items():
+        for row in errors[:rows]:
+            names = ", ".join(f"{name} {count}" for name, count in row["named"].items())
+            lines.append(f"recognition errors ({group}): {row['category']}/{row['colour']} {row['wrong']} of "
+                         f"{row['samples']}: {names}")
+    return "\n".join(lines)
 
 
 def place_report(totals: MetricTotals, kinds: tuple[str, ...]) -> dict:

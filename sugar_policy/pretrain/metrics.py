@@ -87,14 +87,16 @@ class MetricTotals:
 
 
 def recognition(model, batch: PretrainBatch, prompt_features: torch.Tensor, labels: torch.Tensor,
-                totals: MetricTotals, prefix: str = "recognition") -> None:
-    """``labels`` (B,) index of each cloud's category among the prompts."""
+                totals: MetricTotals, prefix: str = "recognition") -> torch.Tensor:
+    """``labels`` (B,) index of each cloud's category among the prompts; returns (B,) the index of the prompt
+    nearest each cloud's [txt] feature (its top-1 answer)."""
     encoding = model.encode(batch.points, batch.centre_idx, batch.group_idx)
     _, text = model.cross_modal(encoding)
     similarity = F.normalize(text, dim=-1) @ F.normalize(prompt_features, dim=-1).T
     ranks = (similarity > similarity.gather(1, labels[:, None])).sum(1)
     totals.add(f"{prefix}_top1", (ranks < 1).float())
     totals.add(f"{prefix}_top5", (ranks < 5).float())
+    return similarity.argmax(dim=1)
 
 
 def masked_points(model, batch: PretrainBatch, totals: MetricTotals, prefix: str) -> None:

@@ -160,6 +160,14 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
     assert sum(n * grounding[f"acc_50_{g}"] for g, n in groups.items() if n) == pytest.approx(
         grounding["acc_50"] * grounding["expressions"])
     assert saved["recognition"]["chance_top1"] == pytest.approx(1 / saved["meta"]["categories"])
+    recognised = saved["recognition"]
+    assert sum(recognised[f"{group}_samples"] for group in saved["recognition_errors"]) == 3
+    for group, errors in saved["recognition_errors"].items():  # the wrong answers add up to 1 - top-1
+        wrong = sum(row["wrong"] for row in errors)
+        samples = recognised[f"{group}_samples"]
+        assert wrong == (round((1 - recognised[f"{group}_top1"]) * samples) if samples else 0)
+        for row in errors:
+            assert row["wrong"] == sum(row["named"].values()) <= row["samples"] and row["category"] not in row["named"]
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
     lines = format_report(report).splitlines()
     names = [name for task in ("recognition", "grounding", "instances", "grasps") for name in saved[task]]
@@ -444,3 +452,16 @@ def test_shipping_a_run_writes_fp16_weights_but_fp32_prefixes_with_their_hash_an
     assert json.loads((target / "provenance.json").read_text())["commit"] == "abc123"  # the earlier one is kept
     with pytest.raises(ValueError, match="not a shipped name"):
         script.ship(run, "mine", evaluation, "abc123", ["x"], 1.0, root=tmp_path / "weights")
+
+
+def test_recognition_errors_count_wrong_answers_per_object_by_hand():
+    from sugar_policy.pretrain.evaluate import format_recognition_errors, recognition_errors
+
+    answered = [("blob", "white", "domino"), ("blob", "white", "block"), ("blob", "white", "domino"),
+                ("blob", "white", "blob"), ("cup", "red", "cup"), ("cube", "teal", "block")]
+    errors = recognition_errors(answered)
+    assert errors == [{"category": "blob", "colour": "white", "samples": 4, "wrong": 3,
+                       "named": {"domino": 2, "block": 1}},
+                      {"category": "cube", "colour": "teal", "samples": 1, "wrong": 1, "named": {"block": 1}}]
+    text = format_recognition_errors({"recognition_errors": {"unseen_colour": errors}}, rows=1)
+    assert text == "recognition errors (unseen_colour): blob/white 3 of 4: domino 2, block 1"
