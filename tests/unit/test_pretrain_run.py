@@ -465,3 +465,20 @@ def test_recognition_errors_count_wrong_answers_per_object_by_hand():
                       {"category": "cube", "colour": "teal", "samples": 1, "wrong": 1, "named": {"block": 1}}]
     text = format_recognition_errors({"recognition_errors": {"unseen_colour": errors}}, rows=1)
     assert text == "recognition errors (unseen_colour): blob/white 3 of 4: domino 2, block 1"
+
+
+def test_the_colour_bias_benchmark_scores_the_objects_as_rendered_as_pretrain_eval_does(run, corpus, tmp_path):
+    from benchmarks.colour_bias import AS_RENDERED
+    from benchmarks.colour_bias import main as colour_bias
+
+    out = tmp_path / "bias.json"
+    report = colour_bias(["--checkpoint", str(run), "--data", str(corpus), "--colours", "red", "azure",
+                          "--out", str(out)])
+    assert [row["colour"] for row in report["rows"]] == [AS_RENDERED, "red", "azure"] and out.exists()
+    evaluated = evaluate_pretrained(PretrainEvalConfig(checkpoint=str(run), data=str(corpus),
+                                                       out=str(tmp_path / "eval.json"), grasp_objects=0,
+                                                       device="cpu"))
+    assert report["samples"] == evaluated["recognition"]["unseen_colour_samples"] == 3
+    assert report["rows"][0]["top1"] == pytest.approx(evaluated["recognition"]["unseen_colour_top1"])
+    for row in report["rows"]:
+        assert sum(c["samples"] for c in row["per_category"].values()) == 3
