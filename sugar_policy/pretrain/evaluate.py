@@ -317,6 +317,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     above_table = CloudRefineConfig(floor_z=TABLE_TOP_Z)
     lifts: dict[str, list[bool]] = defaultdict(list)
     downward: dict[str, list[bool]] = defaultdict(list)
+    per_object: dict[str, list[tuple[int, int]]] = defaultdict(list)  # (lifts, trials) per object, for the interval
     clear: list[bool] = []
     distances, objects, table_objects = [], 0, 0
     count = config.grasps_per_object
@@ -348,7 +349,10 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
             floating["nearest_library"] = library.poses[[index for index, _ in nearest]].astype(np.float64)
             distances += [distance for _, distance in nearest]
         for name, poses in floating.items():
-            lifts[name] += [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in poses]
+            outcomes = [lift_trial(obj, pose, PANDA_MAX_OPENING).lifted for pose in poses]
+            lifts[name] += outcomes
+            if name in ("predicted", "random"):
+                per_object[name].append((sum(outcomes), len(outcomes)))
             if name in DOWNWARD_KINDS:  # the approach axis (z) in the sample's world frame, whose z is up
                 downward[name] += list((resting[:3, :3] @ poses[:, :3, 2].T)[2] < -DOWNWARD_COSINE)
         objects += 1
@@ -362,6 +366,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
         for name, poses in table.items():
             outcomes = [lift_trial(obj, pose, PANDA_MAX_OPENING, resting_pose=resting) for pose in poses]
             lifts[f"table_{name}"] += [outcome.lifted for outcome in outcomes]
+            if name in ("predicted", "random"):
+                per_object[f"table_{name}"].append((sum(o.lifted for o in outcomes), len(outcomes)))
             if name == "predicted":
                 clear += [outcome.clear_of_table for outcome in outcomes]
         table_objects += 1
@@ -373,12 +379,38 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
              *SWAPPED_KINDS)
     table_names = [f"table_{name}" for name in ("predicted", "refined", "random", "topdown_centroid",
                                                 "topdown_centroid_refined")]
+    differences = {}
+    bootstrap_rng = np.random.default_rng(VALIDATION_SEED + 3)
+    for prefix in ("", "table_"):
+        point, low, high = rate_difference_interval(per_object[f"{prefix}predicted"], per_object[f"{prefix}random"],
+                                                    bootstrap_rng)
+        differences.update({f"{prefix}predicted_minus_random": point, f"{prefix}predicted_minus_random_low": low,
+                            f"{prefix}predicted_minus_random_high": high})
     return {**{f"{name}_lift_rate": rate(lifts[name]) for name in (*names, *table_names)},
+            **differences,
             **{f"{name}_downward_share": rate(downward[name]) for name in DOWNWARD_KINDS},
             "table_predicted_clear_rate": rate(clear),
             "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
             "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"]),
             "table_objects": table_objects, "table_trials": len(lifts["table_predicted"])}
+
+
+def rate_difference_interval(first: list[tuple[int, int]], second: list[tuple[int, int]], rng: np.random.Generator,
+                             resamples: int = 2000) -> tuple[float, float, float]:
+    """(pooled lift rate of ``first`` - that of ``second``, 2.5%, 97.5%): ``first[i]`` and ``second[i]`` are the
+    (lifts, trials) of one object, and the bootstrap resamples objects, since the grasps tried on one object are not
+    independent trials. NaNs where either has no trial."""
+    a, b = np.asarray(first, float).reshape(-1, 2), np.asarray(second, float).reshape(-1, 2)
+    if len(a) != len(b):
+        raise ValueError(f"{len(a)} and {len(b)} objects: the two rates must be on the same objects")
+    if not a[:, 1].sum() or not b[:, 1].sum():
+        return float("nan"), float("nan"), float("nan")
+    point = a[:, 0].sum() / a[:, 1].sum() - b[:, 0].sum() / b[:, 1].sum()
+    picks = rng.integers(0, len(a), size=(resamples, len(a)))
+    with np.errstate(invalid="ignore", divide="ignore"):  # a resample without trials is dropped
+        draws = a[picks, 0].sum(1) / a[picks, 1].sum(1) - b[picks, 0].sum(1) / b[picks, 1].sum(1)
+    low, high = np.nanpercentile(draws, [2.5, 97.5])
+    return float(point), float(low), float(high)
 
 
 def format_report(report: dict) -> str:

@@ -51,3 +51,8 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
     for name in ("predicted", "refined", "random", "topdown_centroid", "topdown_centroid_refined"):
         assert 0 <= rates[f"table_{name}_lift_rate"] <= 1
     assert rates["table_random_lift_rate"] > 0 and 0 <= rates["table_predicted_clear_rate"] <= 1
+    for prefix in ("", "table_"):  # the difference the grasp target reads, inside its interval
+        difference = rates[f"{prefix}predicted_minus_random"]
+        assert difference == pytest.approx(rates[f"{prefix}predicted_lift_rate"] - rates[f"{prefix}random_lift_rate"])
+        low, high = rates[f"{prefix}predicted_minus_random_low"], rates[f"{prefix}predicted_minus_random_high"]
+        assert low <= difference <= high

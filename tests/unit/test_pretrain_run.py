@@ -482,3 +482,17 @@ def test_the_colour_bias_benchmark_scores_the_objects_as_rendered_as_pretrain_ev
     assert report["rows"][0]["top1"] == pytest.approx(evaluated["recognition"]["unseen_colour_top1"])
     for row in report["rows"]:
         assert sum(c["samples"] for c in row["per_category"].values()) == 3
+
+
+def test_the_grasp_rate_difference_resamples_objects():
+    import numpy as np
+
+    from sugar_policy.pretrain.evaluate import rate_difference_interval
+
+    same = [(3, 4), (1, 4), (4, 4)]
+    assert rate_difference_interval(same, same, np.random.default_rng(0)) == (0.0, 0.0, 0.0)
+    point, low, high = rate_difference_interval([(4, 4), (4, 4)], [(0, 4), (4, 4)], np.random.default_rng(0))
+    assert point == 0.5 and (low, high) == (0.0, 1.0)  # resampling objects: [1, 1], [1, 2] or [2, 2] -> 1, 0.5, 0
+    assert all(np.isnan(rate_difference_interval([(1, 2)], [(0, 0)], np.random.default_rng(0))))  # no random trial
+    with pytest.raises(ValueError, match="same objects"):
+        rate_difference_interval([(1, 2)], [(1, 2), (0, 2)], np.random.default_rng(0))
