@@ -216,12 +216,18 @@ def run_pretrain(command: PretrainCommand) -> int:
 
 
 def run_pretrain_eval(config: PretrainEvalConfig) -> int:
-    from sugar_policy.pretrain.evaluate import evaluate_pretrained, format_recognition_errors, format_report
+    from sugar_policy.pretrain.evaluate import (
+        evaluate_pretrained,
+        format_grasp_categories,
+        format_recognition_errors,
+        format_report,
+    )
 
     report = evaluate_pretrained(config)
     print(format_report(report))
-    if errors := format_recognition_errors(report):
-        print(errors)
+    for details in (format_recognition_errors(report), format_grasp_categories(report)):
+        if details:
+            print(details)
     print(f"wrote {config.out}")
     return 0
 

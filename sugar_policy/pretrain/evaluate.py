@@ -31,7 +31,9 @@ The clouds are shown as the corpus recorded them, in the robot's frame (no rotat
 expressions name the robot's left and right, which a rotated cloud no longer has. The table is kept half the time,
 as in training. Metric definitions: ``sugar_policy.pretrain.metrics``. The JSON has the top-level keys
 ``recognition``, ``grounding``, ``instances`` and ``grasps`` (metric name -> value, fractions in [0, 1]), ``places``
-for a model with the place head, and ``meta``.
+for a model with the place head, and ``meta``; beside them two breakdowns that say where a score is lost:
+``recognition_errors`` (per group, the objects named wrong and what they were named) and ``grasp_categories`` (per
+category, the predicted and random lift rates, floating and on the table).
 """
 
 from __future__ import annotations
@@ -169,6 +171,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
             kinds = [kind for item in items for kind in item.get("place_kinds", [])]
             scene_tasks(model, batch.to(device), *object_and_plane_masks(items), totals, labels, kinds)
     label_names = (*EXPRESSION_TYPES, *groups)
+    grasp_rates, grasp_categories = (grasp_lift_rates(model, single, grouping, config, device)
+                                     if config.grasp_objects else ({}, {}))
     report = {
         "recognition": {
             **{f"{g}_top{k}": totals.mean(f"{g}_top{k}") for g in groups for k in (1, 5)},
@@ -188,7 +192,8 @@ def evaluate_pretrained(config: PretrainEvalConfig) -> dict:
         "instances": {"miou": totals.mean("instances_iou"),
                       "ap50": average_precision(totals.ap_scores, totals.ap_hits, totals.ap_positives),
                       "instances": totals.ap_positives},
-        "grasps": grasp_lift_rates(model, single, grouping, config, device) if config.grasp_objects else {},
+        "grasps": grasp_rates,
+        "grasp_categories": grasp_categories,
         **({"places": place_report(totals, place_kinds)} if places else {}),
         "meta": {"checkpoint": str(model.source), "step": model.step, "data": str(config.data),
                  "split": config.split, "categories": len(categories), "heldout_categories": sorted(unseen),
@@ -290,13 +295,14 @@ def nearest_by_position(pose: np.ndarray, library: np.ndarray) -> tuple[int, flo
 
 
 def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config: PretrainEvalConfig,
-                     device) -> dict:
+                     device) -> tuple[dict, dict]:
     """Lift rates, on held-out single objects, of the predicted grasps, of the same refined on the cloud, of random
     antipodal library grasps, of the library grasps nearest to the predicted ones, and of top-down grasps at the
     cloud's centroid unrefined and refined (model-free controls): floating (the ``lift_trial`` default) and, as
     ``table_*``, on the table the object rests on in its sample (refined above the table; the random ones drawn
     among the library grasps clear of it, the pool the training labels come from; only on the objects with at
-    least ``grasps_per_object`` such grasps, so every table row has the same objects and trials)."""
+    least ``grasps_per_object`` such grasps, so every table row has the same objects and trials). Returns (those
+    rates, ``category_lift_rates`` of the predicted and random grasps)."""
     from sugar_envs.fusion import TABLE_TOP_Z
     from sugar_envs.scenes.catalogue import load_catalogue
     from sugar_envs.scenes.cloud_grasps import (
@@ -318,6 +324,8 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
     lifts: dict[str, list[bool]] = defaultdict(list)
     downward: dict[str, list[bool]] = defaultdict(list)
     per_object: dict[str, list[tuple[int, int]]] = defaultdict(list)  # (lifts, trials) per object, for the interval
+    categories: list[str] = []  # of each object in per_object's floating rows
+    table_categories: list[str] = []  # and in its table rows
     clear: list[bool] = []
     distances, objects, table_objects = [], 0, 0
     count = config.grasps_per_object
@@ -355,6 +363,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
                 per_object[name].append((sum(outcomes), len(outcomes)))
             if name in DOWNWARD_KINDS:  # the approach axis (z) in the sample's world frame, whose z is up
                 downward[name] += list((resting[:3, :3] @ poses[:, :3, 2].T)[2] < -DOWNWARD_COSINE)
+        categories.append(described["category"])
         objects += 1
         if len(feasible) < count:  # every table row on the same objects, each with count trials
             continue
@@ -370,6 +379,7 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
                 per_object[f"table_{name}"].append((sum(o.lifted for o in outcomes), len(outcomes)))
             if name == "predicted":
                 clear += [outcome.clear_of_table for outcome in outcomes]
+        table_categories.append(described["category"])
         table_objects += 1
 
     def rate(outcomes: list[bool]) -> float:
@@ -386,13 +396,50 @@ def grasp_lift_rates(model, single: CorpusArrays, grouping: GroupingSpec, config
                                                     bootstrap_rng)
         differences.update({f"{prefix}predicted_minus_random": point, f"{prefix}predicted_minus_random_low": low,
                             f"{prefix}predicted_minus_random_high": high})
+    by_category = category_lift_rates({prefix: (prefix_categories, per_object[f"{prefix}predicted"],
+                                                per_object[f"{prefix}random"])
+                                       for prefix, prefix_categories in (("", categories),
+                                                                         ("table_", table_categories))})
     return {**{f"{name}_lift_rate": rate(lifts[name]) for name in (*names, *table_names)},
             **differences,
             **{f"{name}_downward_share": rate(downward[name]) for name in DOWNWARD_KINDS},
             "table_predicted_clear_rate": rate(clear),
             "nearest_library_distance_cm": float(np.median(distances) * 100) if distances else float("nan"),
             "objects": objects, "predicted_trials": len(lifts["predicted"]), "random_trials": len(lifts["random"]),
-            "table_objects": table_objects, "table_trials": len(lifts["table_predicted"])}
+            "table_objects": table_objects, "table_trials": len(lifts["table_predicted"])}, by_category
+
+
+def category_lift_rates(rows: dict[str, tuple[list[str], list[tuple[int, int]], list[tuple[int, int]]]]) -> dict:
+    """Category -> its objects and the lift rates of its predicted and random grasps, per row prefix ("" floating,
+    "table_"), from ``rows`` prefix -> (category of each object, (lifts, trials) of its predicted grasps, of its
+    random ones); categories with the most objects first. Says where the predictions lose to random grasps."""
+    report: dict[str, dict] = {}
+    for prefix, (categories, predicted, random) in rows.items():
+        if not len(categories) == len(predicted) == len(random):
+            raise ValueError(f"{prefix or 'floating'} rows: {len(categories)} categories for {len(predicted)} and "
+                             f"{len(random)} objects")
+        for category in sorted(set(categories)):
+            chosen = [i for i, c in enumerate(categories) if c == category]
+            row = report.setdefault(category, {})
+            row[f"{prefix}objects"] = len(chosen)
+            for name, outcomes in (("predicted", predicted), ("random", random)):
+                lifted, trials = (sum(outcomes[i][k] for i in chosen) for k in (0, 1))
+                row[f"{prefix}{name}_lift_rate"] = lifted / trials if trials else float("nan")
+    return dict(sorted(report.items(), key=lambda item: (-item[1].get("objects", 0), item[0])))
+
+
+def format_grasp_categories(report: dict) -> str:
+    """Per category (held-out ones marked), the floating lift rates of predicted and random grasps:
+    ``grasps (teddy bear, held-out category) 11 objects: predicted 0.477, random 0.955``."""
+    heldout = set(report.get("meta", {}).get("heldout_categories", []))
+    lines = []
+    for category, row in report.get("grasp_categories", {}).items():
+        if "objects" not in row:
+            continue
+        mark = ", held-out category" if category in heldout else ""
+        lines.append(f"grasps ({category}{mark}) {row['objects']} objects: predicted {row['predicted_lift_rate']:.3f}, "
+                     f"random {row['random_lift_rate']:.3f}")
+    return "\n".join(lines)
 
 
 def rate_difference_interval(first: list[tuple[int, int]], second: list[tuple[int, int]], rng: np.random.Generator,

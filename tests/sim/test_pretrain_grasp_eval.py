@@ -35,8 +35,9 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
     mc = model.config
     config = PretrainEvalConfig(checkpoint="sugar-cpu", data=str(tmp_path), out=str(tmp_path / "e.json"),
                                 grasp_objects=2, grasps_per_object=3, device="cpu")
-    rates = grasp_lift_rates(model, CorpusArrays(root), GroupingSpec(mc.num_points, mc.num_groups, mc.group_size),
-                             config, "cpu")
+    single = CorpusArrays(root)
+    rates, categories = grasp_lift_rates(model, single, GroupingSpec(mc.num_points, mc.num_groups, mc.group_size),
+                                         config, "cpu")
     assert rates["objects"] == 2 and rates["predicted_trials"] == 6 and rates["random_trials"] == 6
     names = ("predicted", "refined", "random", "nearest_library", "topdown_centroid", "topdown_centroid_refined",
              "predicted_rotation_at_centroid", "topdown_at_predicted_position")
@@ -56,3 +57,10 @@ def test_grasp_lift_rates_of_the_shipped_checkpoint(tmp_path):
         assert difference == pytest.approx(rates[f"{prefix}predicted_lift_rate"] - rates[f"{prefix}random_lift_rate"])
         low, high = rates[f"{prefix}predicted_minus_random_low"], rates[f"{prefix}predicted_minus_random_high"]
         assert low <= difference <= high
+    # per category: the objects add up, and the trial-weighted rates give the overall ones back (3 trials each)
+    assert set(categories) == {single.meta[i]["objects"][0]["category"] for i in range(2)}
+    assert sum(row["objects"] for row in categories.values()) == 2
+    assert sum(row.get("table_objects", 0) for row in categories.values()) == rates["table_objects"]
+    for name in ("predicted", "random"):
+        overall = sum(row[f"{name}_lift_rate"] * row["objects"] for row in categories.values()) / 2
+        assert overall == pytest.approx(rates[f"{name}_lift_rate"])

@@ -169,6 +169,7 @@ def test_pretrain_eval_reports_the_four_tasks(run, corpus, tmp_path):
         for row in errors:
             assert row["wrong"] == sum(row["named"].values()) <= row["samples"] and row["category"] not in row["named"]
     assert saved["instances"]["instances"] == 9  # three scenes of three objects
+    assert saved["grasps"] == saved["grasp_categories"] == {}  # grasp_objects=0 skips the simulator
     lines = format_report(report).splitlines()
     names = [name for task in ("recognition", "grounding", "instances", "grasps") for name in saved[task]]
     assert len(lines) == 1 + len(names) and len({len(line) for line in lines}) == 1  # one column, every name fits
@@ -465,6 +466,23 @@ def test_recognition_errors_count_wrong_answers_per_object_by_hand():
                       {"category": "cube", "colour": "teal", "samples": 1, "wrong": 1, "named": {"block": 1}}]
     text = format_recognition_errors({"recognition_errors": {"unseen_colour": errors}}, rows=1)
     assert text == "recognition errors (unseen_colour): blob/white 3 of 4: domino 2, block 1"
+
+
+def test_grasp_categories_pool_the_trials_of_each_category_by_hand():
+    from sugar_policy.pretrain.evaluate import category_lift_rates, format_grasp_categories
+
+    floating = (["bear", "cup", "bear"], [(1, 4), (0, 4), (3, 4)], [(4, 4), (1, 4), (3, 4)])
+    table = (["bear"], [(2, 4)], [(3, 4)])
+    rows = category_lift_rates({"": floating, "table_": table})
+    assert list(rows) == ["bear", "cup"]  # the most objects first
+    assert rows["bear"] == {"objects": 2, "predicted_lift_rate": 0.5, "random_lift_rate": 0.875,
+                            "table_objects": 1, "table_predicted_lift_rate": 0.5, "table_random_lift_rate": 0.75}
+    assert rows["cup"] == {"objects": 1, "predicted_lift_rate": 0.0, "random_lift_rate": 0.25}
+    text = format_grasp_categories({"grasp_categories": rows, "meta": {"heldout_categories": ["bear"]}})
+    assert text.splitlines() == ["grasps (bear, held-out category) 2 objects: predicted 0.500, random 0.875",
+                                 "grasps (cup) 1 objects: predicted 0.000, random 0.250"]
+    with pytest.raises(ValueError, match="2 categories for 3"):
+        category_lift_rates({"": (["bear", "cup"], floating[1], floating[2])})
 
 
 def test_the_colour_bias_benchmark_scores_the_objects_as_rendered_as_pretrain_eval_does(run, corpus, tmp_path):
