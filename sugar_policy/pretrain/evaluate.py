@@ -430,7 +430,7 @@ def category_lift_rates(rows: dict[str, tuple[list[str], list[tuple[int, int]], 
 
 def format_grasp_categories(report: dict) -> str:
     """Per category (held-out ones marked), the floating lift rates of predicted and random grasps:
-    ``grasps (teddy bear, held-out category) 11 objects: predicted 0.477, random 0.955``."""
+    ``grasps (teddy bear, held-out category) 52 objects: predicted 0.562, random 0.923``."""
     heldout = set(report.get("meta", {}).get("heldout_categories", []))
     lines = []
     for category, row in report.get("grasp_categories", {}).items():
