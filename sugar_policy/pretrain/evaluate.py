@@ -433,9 +433,7 @@ def format_grasp_categories(report: dict) -> str:
     ``grasps (teddy bear, held-out category) 52 objects: predicted 0.562, random 0.923``."""
     heldout = set(report.get("meta", {}).get("heldout_categories", []))
     lines = []
-    for category, row in report.get("grasp_categories", {}).items():
-        if "objects" not in row:
-            continue
+    for category, row in report.get("grasp_categories", {}).items():  # every category has floating rows
         mark = ", held-out category" if category in heldout else ""
         lines.append(f"grasps ({category}{mark}) {row['objects']} objects: predicted {row['predicted_lift_rate']:.3f}, "
                      f"random {row['random_lift_rate']:.3f}")
