@@ -8,7 +8,7 @@
 #     (Debian 12: from bookworm-backports), the only CPU Vulkan driver SAPIEN accepts.
 # Environment: PYTHON (interpreter to build the venv from), SUGAR_VENV (venv path),
 #   SUGAR_TORCH_INDEX_URL (a pip index that serves CPU torch wheels, for machines whose default index
-#   only has CUDA builds).
+#   only has CUDA builds), SUGAR_SETUP_FREE_GB (free disk a new install asks for, default 5).
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -39,11 +39,23 @@ apt_install() {
         || die "apt-get install $* failed"
 }
 
+# A full install is about 4 GB (torch, open3d, SAPIEN, ManiSkill): refuse up front rather than let pip stop
+# half-way with "No space left on device".
+need_gb="${SUGAR_SETUP_FREE_GB:-5}"
+check_free_space() {
+    local dir="$venv" free_kb
+    while [ ! -d "$dir" ]; do dir="$(dirname "$dir")"; done
+    free_kb="$(df -Pk "$dir" 2>/dev/null | awk 'NR == 2 {print $4}')"
+    [ -z "$free_kb" ] || [ "$free_kb" -ge $((need_gb * 1024 * 1024)) ] \
+        || die "only $((free_kb / 1024)) MB free on $dir; installing needs about $need_gb GB (free some space, or set SUGAR_VENV to a folder on another disk)"
+}
+
 # --- Python environment -------------------------------------------------------------------------------
 command -v "$py" >/dev/null 2>&1 || die "no Python interpreter '$py' (set PYTHON=...)"
 "$py" -c 'import sys; sys.exit(not ((3, 10) <= sys.version_info[:2] <= (3, 12)))' \
     || die "Python 3.10-3.12 required, '$py' is $("$py" -V 2>&1)"
 if [ ! -x "$venv/bin/python" ]; then
+    check_free_space
     say "creating virtual environment $venv"
     "$py" -m venv "$venv" || die "could not create a venv (Debian: apt-get install python3-venv)"
 fi
@@ -51,6 +63,7 @@ vpy="$venv/bin/python"
 pip() { "$vpy" -m pip --disable-pip-version-check "$@"; }
 
 if ! "$vpy" -c 'import torch' >/dev/null 2>&1; then
+    check_free_space
     if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then
         say "NVIDIA driver found: installing torch (CUDA build)"
         pip install -q "torch>=2.1,<=2.13.0"

@@ -444,11 +444,14 @@ def rate_difference_interval(first: list[tuple[int, int]], second: list[tuple[in
                              resamples: int = 2000) -> tuple[float, float, float]:
     """(pooled lift rate of ``first`` - that of ``second``, 2.5%, 97.5%): ``first[i]`` and ``second[i]`` are the
     (lifts, trials) of one object, and the bootstrap resamples objects, since the grasps tried on one object are not
-    independent trials. NaNs where either has no trial."""
+    independent trials. Only the objects with trials on both sides count (a cone has no library grasps to draw
+    random ones from: its predicted grasps would count on one side only). NaNs where no object has both."""
     a, b = np.asarray(first, float).reshape(-1, 2), np.asarray(second, float).reshape(-1, 2)
     if len(a) != len(b):
         raise ValueError(f"{len(a)} and {len(b)} objects: the two rates must be on the same objects")
-    if not a[:, 1].sum() or not b[:, 1].sum():
+    both = (a[:, 1] > 0) & (b[:, 1] > 0)
+    a, b = a[both], b[both]
+    if not len(a):
         return float("nan"), float("nan"), float("nan")
     point = a[:, 0].sum() / a[:, 1].sum() - b[:, 0].sum() / b[:, 1].sum()
     picks = rng.integers(0, len(a), size=(resamples, len(a)))

@@ -512,5 +512,7 @@ def test_the_grasp_rate_difference_resamples_objects():
     point, low, high = rate_difference_interval([(4, 4), (4, 4)], [(0, 4), (4, 4)], np.random.default_rng(0))
     assert point == 0.5 and (low, high) == (0.0, 1.0)  # resampling objects: [1, 1], [1, 2] or [2, 2] -> 1, 0.5, 0
     assert all(np.isnan(rate_difference_interval([(1, 2)], [(0, 0)], np.random.default_rng(0))))  # no random trial
+    # an object without random trials (a cone: no library grasps) leaves the predicted side too
+    assert rate_difference_interval([(4, 4), (2, 4)], [(0, 0), (1, 4)], np.random.default_rng(0)) == (0.25, 0.25, 0.25)
     with pytest.raises(ValueError, match="same objects"):
         rate_difference_interval([(1, 2)], [(1, 2), (0, 2)], np.random.default_rng(0))
