@@ -51,6 +51,11 @@ class PretrainHeadsConfig:
     """Feature size of the image teacher (OpenCLIP ViT-bigG-14: 1280); None: no image head."""
     place: bool = False
     """A place-grounding head (set from ``PretrainConfig.places_per_scene``)."""
+    point_refine: bool = False
+    """Ours, not in SUGAR: every point's interpolated feature plus an MLP of that feature and the point's own xyz and
+    rgb (its last layer starts at zero, so a loaded model starts unchanged). Interpolating 3 of the scene's group
+    tokens blurs object borders in the masks and grasps; a point's own colour marks most of them. False: SUGAR's
+    plain interpolation."""
 
     def __post_init__(self) -> None:
         for name in ("mpm_depth", "num_queries", "text_teacher_dim"):
@@ -61,8 +66,9 @@ class PretrainHeadsConfig:
                                                    or not isinstance(self.image_teacher_dim, int)
                                                    or self.image_teacher_dim < 1):
             raise ValueError(f"image_teacher_dim must be None or an int >= 1, got {self.image_teacher_dim!r}")
-        if not isinstance(self.place, bool):
-            raise ValueError(f"place must be True or False, got {self.place!r}")
+        for name in ("place", "point_refine"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -169,9 +175,13 @@ class SugarPretrainModel(nn.Module):
             self.place_pos = nn.Parameter(torch.zeros(1, 1, d))
             self.place_offset = mlp(2 * d, d, 3)
             learned += [self.place_token, self.place_pos]
+        self.point_refine = mlp(d + 6, d, d) if self.heads.point_refine else None
         self.apply(init_weights)
         for parameter in learned:
             nn.init.trunc_normal_(parameter, std=0.02)
+        if self.point_refine is not None:
+            nn.init.zeros_(self.point_refine[-1].weight)
+            nn.init.zeros_(self.point_refine[-1].bias)
 
     # ------------------------------------------------------------------ shared
     def encode(self, points: torch.Tensor, centre_idx: torch.Tensor | None = None,
@@ -180,8 +190,12 @@ class SugarPretrainModel(nn.Module):
         return self.encoder(points, centre_idx, group_idx)
 
     def point_features(self, points: torch.Tensor, encoding: Encoding) -> torch.Tensor:
-        """(B, N, d): the last layer's group tokens interpolated to every point (3-NN inverse distance)."""
-        return interpolate_features(points[..., :3], encoding.centres, encoding.features)
+        """(B, N, d) from points (B, N, 6): the last layer's group tokens interpolated to every point (3-NN inverse
+        distance), refined with the point's own xyz and rgb where the heads have ``point_refine``."""
+        features = interpolate_features(points[..., :3], encoding.centres, encoding.features)
+        if self.point_refine is None:
+            return features
+        return features + self.point_refine(torch.cat([features, points[..., :6]], dim=-1))
 
     # ------------------------------------------------------------------ tasks
     def masked_points(self, points: torch.Tensor, mask: torch.Tensor, centre_idx: torch.Tensor | None = None,

@@ -247,14 +247,30 @@ def load_pretrained_model(path: str | Path, device: str = "cpu") -> SugarPretrai
 
 def initial_weights(source: str, model_config: ModelConfig, heads: PretrainHeadsConfig) -> dict[str, torch.Tensor]:
     """The state dict of the pre-training model at ``source``, checked to fit a run of ``model_config`` and
-    ``heads`` (before the run directory is written)."""
+    ``heads`` (before the run directory is written). A run may add ``point_refine`` to a model made without it:
+    the refinement then starts fresh (``load_initial_weights``)."""
     model = load_pretrained_model(source)
+    theirs_heads = {**model.heads.to_dict(), "point_refine": model.heads.point_refine or heads.point_refine}
     for name, theirs, ours in (("model", model.config.to_dict(), model_config.to_dict()),
-                               ("heads", model.heads.to_dict(), heads.to_dict())):
+                               ("heads", theirs_heads, heads.to_dict())):
         if theirs != ours:
             differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
             raise ValueError(f"--init {source}: its {name} differ from this run's in {differ}")
     return model.state_dict()
+
+
+FRESH_PREFIXES = ("point_refine.",)
+"""Parameters an ``--init`` may lack (a part its run did not have), which then keep their fresh values."""
+
+
+def load_initial_weights(model: SugarPretrainModel, start: dict[str, torch.Tensor]) -> list[str]:
+    """Load ``start`` (``initial_weights``) into ``model``; returns the names left fresh, only ever those under
+    ``FRESH_PREFIXES``."""
+    missing, unexpected = model.load_state_dict(start, strict=False)
+    wrong = list(unexpected) + [name for name in missing if not name.startswith(FRESH_PREFIXES)]
+    if wrong:
+        raise ValueError(f"--init weights do not fit the model: {sorted(wrong)}")
+    return sorted(missing)
 
 
 class PretrainData(PretrainDataset):
@@ -345,7 +361,9 @@ def pretrain(config: PretrainConfig, resume: bool = False) -> Path:
     def build() -> tuple[PretrainData, SugarPretrainModel]:
         model = SugarPretrainModel(model_config, config.heads)
         if start is not None:
-            model.load_state_dict(start)
+            fresh = load_initial_weights(model, start)
+            if fresh and rank == 0:
+                tqdm.write(f"--init {config.init}: {len(fresh)} tensors start fresh ({', '.join(fresh)})")
         freeze_parameters(model, config.freeze)
         return dataset, model
 

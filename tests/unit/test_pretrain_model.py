@@ -1,11 +1,13 @@
 """The pre-training network: head shapes, masked groups that never reach the encoder, policy-compatible names, and
 an overfit of one tiny batch that drives every task's loss down."""
 
+import pytest
 import torch
 
 from sugar_policy.model.config import ModelConfig
 from sugar_policy.model.policy import SugarPolicy
 from sugar_policy.pretrain import losses
+from sugar_policy.pretrain.losses import interpolate_features
 from sugar_policy.pretrain.model import PretrainHeadsConfig, SugarPretrainModel, snap_to_instances
 
 TINY = ModelConfig(num_points=128, num_groups=16, group_size=8, dim=32, depth=2, heads=2,
@@ -50,6 +52,23 @@ def test_heads_give_their_shapes():
     assert not any(name.startswith("place_") for name in without.state_dict())
     assert SugarPretrainModel(TINY, PretrainHeadsConfig(num_queries=4, text_teacher_dim=10)).cross_modal(
         visible)[0] is None
+
+
+def test_the_point_refinement_starts_as_plain_interpolation_and_reads_each_points_colour():
+    torch.manual_seed(2)
+    model = SugarPretrainModel(TINY, PretrainHeadsConfig(num_queries=4, text_teacher_dim=10, point_refine=True))
+    points = torch.randn(1, TINY.num_points, 6)
+    encoding = model.encode(points)
+    plain = interpolate_features(points[..., :3], encoding.centres, encoding.features)
+    torch.testing.assert_close(model.point_features(points, encoding), plain)
+    torch.nn.init.normal_(model.point_refine[-1].weight)  # as after training: the refinement contributes
+    recoloured = points.clone()
+    recoloured[0, 5, 3:] = -recoloured[0, 5, 3:]
+    moved = (model.point_features(recoloured, encoding) - model.point_features(points, encoding)).abs().sum(-1)
+    assert moved[0, 5] > 0 and torch.count_nonzero(moved) == 1  # only the repainted point's feature changes
+    assert SugarPretrainModel(TINY, PretrainHeadsConfig(num_queries=4, text_teacher_dim=10)).point_refine is None
+    with pytest.raises(ValueError, match="point_refine"):
+        PretrainHeadsConfig(point_refine=1)
 
 
 def test_a_masked_group_never_reaches_the_visible_encoding():

@@ -30,6 +30,7 @@ from sugar_policy.pretrain.evaluate import (
 )
 from sugar_policy.pretrain.masks import mask_iou, mask_iou_rows
 from sugar_policy.pretrain.metrics import average_precision, picked_object_hits
+from sugar_policy.pretrain.model import PretrainHeadsConfig
 from sugar_policy.pretrain.objective import PretrainLossConfig
 from sugar_policy.pretrain.run import PretrainConfig, load_pretrained_model, pretrain, saved_pretrain_config
 from sugar_policy.trainer import OptimConfig, Trainer, TrainerConfig
@@ -340,6 +341,28 @@ def test_a_run_from_another_runs_weights_with_the_choice_loss(corpus, run, tmp_p
         pretrain(replace(config_for(corpus, tmp_path / "other"), init=str(run), places_per_scene=1,
                          place_kinds=("far_side",)))
     assert not (tmp_path / "other").exists()
+
+
+def test_a_run_may_add_the_point_refinement_to_weights_made_without_it(corpus, run, tmp_path, capsys):
+    from sugar_policy.pretrain.run import load_initial_weights
+
+    out = tmp_path / "refined"
+    pretrain(replace(config_for(corpus, out, steps=1), init=str(run), heads=PretrainHeadsConfig(point_refine=True)))
+    assert "4 tensors start fresh (point_refine.0.bias, point_refine.0.weight, point_refine.2.bias" in \
+        capsys.readouterr().out
+    source = load_file(str(RunLayout(run).latest() / "model.safetensors"))
+    continued = load_file(str(RunLayout(out).latest() / "model.safetensors"))
+    assert {k for k in continued if k not in source} == {f"point_refine.{i}.{p}" for i in (0, 2)
+                                                        for p in ("weight", "bias")}
+    weights = {name for name, _ in load_pretrained_model(run).named_parameters()} & source.keys()  # no BN stats
+    assert max(float((continued[k] - source[k]).abs().max()) for k in weights) < 2e-3  # one step from the source's
+    assert load_pretrained_model(out).heads.point_refine
+    with pytest.raises(ValueError, match=r"heads differ .*point_refine"):  # refined weights into a plain run
+        pretrain(replace(config_for(corpus, tmp_path / "plain"), init=str(out)))
+    assert not (tmp_path / "plain").exists()
+    plain = load_pretrained_model(run)
+    with pytest.raises(ValueError, match="do not fit"):  # only the refinement may be missing
+        load_initial_weights(plain, {k: v for k, v in source.items() if not k.startswith("grasp_head.")})
 
 
 def test_grasp_neighbours_score_each_point_against_the_nearest_of_its_neighbours_grasps(corpus, run, tmp_path):
