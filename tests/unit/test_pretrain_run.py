@@ -357,6 +357,10 @@ def test_a_run_may_add_the_point_refinement_to_weights_made_without_it(corpus, r
     weights = {name for name, _ in load_pretrained_model(run).named_parameters()} & source.keys()  # no BN stats
     assert max(float((continued[k] - source[k]).abs().max()) for k in weights) < 2e-3  # one step from the source's
     assert load_pretrained_model(out).heads.point_refine
+    policy = SugarPolicy(replace(PRESETS["cpu"], text_dim=384), TextConfig(), EnvOptions(), ("SugarReachTarget-v0",))
+    report = load_matching_parameters(policy, out)  # the policy has no point features: the refinement stays out
+    assert "point_refine.0.weight" in report["not_in_model"] and "encoder.blocks.0.attn.q.weight" in report["loaded"]
+    assert not report["shape_mismatch"]
     with pytest.raises(ValueError, match=r"heads differ .*point_refine"):  # refined weights into a plain run
         pretrain(replace(config_for(corpus, tmp_path / "plain"), init=str(out)))
     assert not (tmp_path / "plain").exists()
