@@ -245,12 +245,19 @@ def load_pretrained_model(path: str | Path, device: str = "cpu") -> SugarPretrai
     return model.to(device).eval()
 
 
+ADDABLE_HEADS = {"point_refine": "point_refine."}
+"""Heads flags a run may switch on over an ``--init`` made without them -> the prefix of the parameters they add,
+which then keep their fresh values."""
+
+
 def initial_weights(source: str, model_config: ModelConfig, heads: PretrainHeadsConfig) -> dict[str, torch.Tensor]:
     """The state dict of the pre-training model at ``source``, checked to fit a run of ``model_config`` and
-    ``heads`` (before the run directory is written). A run may add ``point_refine`` to a model made without it:
-    the refinement then starts fresh (``load_initial_weights``)."""
+    ``heads`` (before the run directory is written). A run may add the parts of ``ADDABLE_HEADS`` to a model
+    made without them: those then start fresh (``load_initial_weights``)."""
     model = load_pretrained_model(source)
-    theirs_heads = {**model.heads.to_dict(), "point_refine": model.heads.point_refine or heads.point_refine}
+    theirs_heads = model.heads.to_dict()
+    for flag in ADDABLE_HEADS:  # a part this run adds is no difference
+        theirs_heads[flag] = theirs_heads[flag] or getattr(heads, flag)
     for name, theirs, ours in (("model", model.config.to_dict(), model_config.to_dict()),
                                ("heads", theirs_heads, heads.to_dict())):
         if theirs != ours:
@@ -259,15 +266,12 @@ def initial_weights(source: str, model_config: ModelConfig, heads: PretrainHeads
     return model.state_dict()
 
 
-FRESH_PREFIXES = ("point_refine.",)
-"""Parameters an ``--init`` may lack (a part its run did not have), which then keep their fresh values."""
-
-
 def load_initial_weights(model: SugarPretrainModel, start: dict[str, torch.Tensor]) -> list[str]:
-    """Load ``start`` (``initial_weights``) into ``model``; returns the names left fresh, only ever those under
-    ``FRESH_PREFIXES``."""
+    """Load ``start`` (``initial_weights``) into ``model``; returns the names left fresh, only ever those of the
+    parts of ``ADDABLE_HEADS``."""
     missing, unexpected = model.load_state_dict(start, strict=False)
-    wrong = list(unexpected) + [name for name in missing if not name.startswith(FRESH_PREFIXES)]
+    fresh = tuple(ADDABLE_HEADS.values())
+    wrong = list(unexpected) + [name for name in missing if not name.startswith(fresh)]
     if wrong:
         raise ValueError(f"--init weights do not fit the model: {sorted(wrong)}")
     return sorted(missing)
